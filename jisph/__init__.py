@@ -1,0 +1,31 @@
+"""jisph: incompressible SPH (ISPH) in JAX for flood waves over uneven beds.
+
+Implements Farmani et al., Scientia Iranica A (2019): a projection ISPH (Shao & Lo 2003) with a
+cubic-spline kernel, a density-based free-surface rule (11), wall + dummy particle boundaries,
+and a matrix-free CG pressure projection; jit-compiled, scanned over time, differentiable.
+
+float64 is enabled at import so that float64 scenes are possible; every array jisph creates
+carries the dtype of its scene (`SceneConfig.dtype`), so float32 scenes stay float32.
+"""
+
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)
+
+from ._geometry import Geometry  # noqa: E402
+from ._neighbors import NeighborSpec  # noqa: E402
+from ._pressure import PPESystem, SolveInfo, dense_solve, make_cg_solve  # noqa: E402
+from ._results import Code, SimulationError, describe  # noqa: E402
+from ._scenes import Scene, column_collapse, still_tank  # noqa: E402
+from ._simulate import CapacityWarning, ConvergenceWarning, Simulation  # noqa: E402
+from ._state import Kind, Params, ParticleState  # noqa: E402
+from ._step import SceneConfig, StepInfo, initial_state, make_step  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CapacityWarning", "Code", "ConvergenceWarning", "Geometry", "Kind", "NeighborSpec",
+    "PPESystem", "Params", "ParticleState", "Scene", "SceneConfig", "Simulation",
+    "SimulationError", "SolveInfo", "StepInfo", "column_collapse", "dense_solve", "describe",
+    "initial_state", "make_cg_solve", "make_step", "still_tank",
+]

@@ -1,0 +1,253 @@
+"""Geometry builders: solid boundaries as polylines with a wall line and two dummy lines, and
+fluid filled on a lattice clear of the walls. Host-side numpy; the result is a `Geometry`.
+
+A solid boundary is a polyline with the solid on its right-hand side (walking along it). The
+physical wall surface is the polyline itself; particle layer k (k = 0 wall, 1-2 dummies) is the
+polyline offset by (k + ½)·dr into the solid, resampled at spacing ≈ dr. Where the offsets of
+two segments diverge (a corner convex towards the solid, e.g. the tank's inner corner or the
+toe of a hump) they are extended to their intersection; where they cross (the crest of a
+hump, the top corners of an obstacle) they are cut at it. These mitre joins give a rectangular
+corner the same particles as a lattice; only turns sharper than 100° get an arc. Fluid particles sit
+at ((i + ½) dr, (j + ½) dr) cell centres, at least dr/2 from every wall surface, so a flat bed
+at y = 0 has its wall line at y = −dr/2 and its first fluid row at y = +dr/2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+N_LAYERS = 3  # one wall line + two dummy lines
+
+
+@dataclasses.dataclass(frozen=True)
+class Geometry:
+    """Particles of a scene before they become a `ParticleState`.
+
+    Attributes:
+      position: ``[N, 2]``; fluid first, then wall, then dummy particles.
+      kind: ``[N]`` `Kind` values.
+      mirror: ``[N]`` index of the wall particle a dummy copies (own index otherwise).
+      normal: ``[N, 2]`` unit normal into the solid for wall/dummy particles, zero for fluid.
+      dr: initial spacing.
+      polylines: the solid boundaries (each ``[P, 2]``), for drawing and level measurement.
+    """
+
+    position: np.ndarray
+    kind: np.ndarray
+    mirror: np.ndarray
+    normal: np.ndarray
+    dr: float
+    polylines: tuple
+
+    @property
+    def n_fluid(self) -> int:
+        return int(np.sum(self.kind == 0))
+
+
+def _right_normals(p):
+    d = np.diff(p, axis=0)
+    length = np.linalg.norm(d, axis=1)
+    if np.any(length <= 0):
+        k = int(np.argmin(length))
+        raise ValueError(f"polyline has a zero-length segment at vertex {k}: {p[k].tolist()}")
+    d = d / length[:, None]
+    return d, np.stack([d[:, 1], -d[:, 0]], axis=1)
+
+
+def offset_path(poly, d, dr, max_miter_turn_deg=100.0):
+    """Offset of a polyline by distance d to its right, resampled at spacing ≈ dr.
+
+    Joins are mitred (the offsets of two segments extended or cut to their intersection),
+    which keeps rectangular corners lattice-like; turns sharper than `max_miter_turn_deg`
+    towards the fluid get an arc instead. Each piece (segment or arc) is resampled on its own,
+    so the joints themselves are particles and straight walls keep spacing dr.
+
+    Returns ``(points[P, 2], normals[P, 2])`` with the unit normal pointing into the solid.
+    """
+    p = np.asarray(poly, dtype=np.float64)
+    dirs, nrm = _right_normals(p)
+    ns = len(dirs)
+    starts, ends, arcs = [None] * ns, [None] * ns, [None] * ns
+    starts[0] = p[0] + d * nrm[0]
+    ends[-1] = p[-1] + d * nrm[-1]
+    limit = np.cos(np.radians(max_miter_turn_deg) / 2)
+    for k in range(1, ns):
+        a, b = nrm[k - 1], nrm[k]
+        bis = a + b
+        nb_ = np.linalg.norm(bis)
+        cos_half = nb_ / 2.0
+        cross = dirs[k - 1, 0] * dirs[k, 1] - dirs[k - 1, 1] * dirs[k, 0]
+        if cos_half >= limit or cross < 0:
+            j = p[k] + d * (bis / nb_) / cos_half if nb_ > 1e-12 else p[k] + d * a
+            ends[k - 1] = starts[k] = j
+        else:  # sharp left turn: arc around the vertex
+            ang0, ang1 = np.arctan2(a[1], a[0]), np.arctan2(b[1], b[0])
+            while ang1 > ang0:
+                ang1 -= 2 * np.pi
+            t = np.linspace(ang0, ang1, 64)
+            rad = np.stack([np.cos(t), np.sin(t)], axis=1)
+            arc = p[k] + d * rad
+            ends[k - 1], starts[k] = arc[0], arc[-1]
+            arcs[k] = (arc, rad)
+    pts, nrms = [starts[0]], [nrm[0]]
+
+    def add_piece(q, n):
+        seg = np.linalg.norm(np.diff(q, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        m = max(1, int(round(s[-1] / dr)))
+        si = np.arange(1, m + 1) * s[-1] / m
+        pts.extend(np.stack([np.interp(si, s, q[:, 0]), np.interp(si, s, q[:, 1])], 1))
+        nn = np.stack([np.interp(si, s, n[:, 0]), np.interp(si, s, n[:, 1])], 1)
+        nrms.extend(nn / np.linalg.norm(nn, axis=1, keepdims=True))
+
+    for k in range(ns):
+        if arcs[k] is not None:
+            add_piece(*arcs[k])
+        if np.dot(ends[k] - starts[k], dirs[k]) > 1e-12:  # a piece cut away by two mitres
+            add_piece(np.stack([starts[k], ends[k]]), np.stack([nrm[k], nrm[k]]))
+    return np.array(pts), np.array(nrms)
+
+
+def wall_layers(poly, dr, n_layers: int = N_LAYERS):
+    """Wall line + dummy lines along one polyline (solid on its right).
+
+    Returns ``(position[M, 2], layer[M], normal[M, 2])``.
+    """
+    out_p, out_l, out_n = [], [], []
+    for k in range(n_layers):
+        d = (k + 0.5) * dr
+        q, n = offset_path(poly, d, dr)
+        out_p.append(q)
+        out_n.append(n)
+        out_l.append(np.full(len(q), k))
+    return np.concatenate(out_p), np.concatenate(out_l), np.concatenate(out_n)
+
+
+def segment_distance(points, poly):
+    """Distance from points ``[M, 2]`` to a polyline, and the side (+1 left = fluid, −1 right)."""
+    p = np.asarray(poly, dtype=np.float64)
+    a, b = p[:-1], p[1:]
+    ab = b - a
+    ap = points[:, None, :] - a[None]
+    t = np.clip(np.sum(ap * ab[None], -1) / np.sum(ab * ab, -1)[None], 0.0, 1.0)
+    foot = a[None] + t[..., None] * ab[None]
+    dist = np.linalg.norm(points[:, None, :] - foot, axis=-1)
+    k = np.argmin(dist, axis=1)
+    rows = np.arange(len(points))
+    # side from the nearest segment; at a shared vertex use the closer of the two by the angle
+    cross = ab[k, 0] * ap[rows, k, 1] - ab[k, 1] * ap[rows, k, 0]
+    side = np.where(cross >= 0, 1.0, -1.0)
+    return dist[rows, k], side
+
+
+def lattice_block(x0, x1, y0, y1, dr):
+    """Cell-centre lattice filling [x0, x1] × [y0, y1] (dr/2 from each edge)."""
+    nx = int(round((x1 - x0) / dr))
+    ny = int(round((y1 - y0) / dr))
+    if nx < 1 or ny < 1:
+        raise ValueError(
+            f"fluid block [{x0}, {x1}] x [{y0}, {y1}] is smaller than one spacing dr = {dr}")
+    x = x0 + (np.arange(nx) + 0.5) * (x1 - x0) / nx
+    y = y0 + (np.arange(ny) + 0.5) * (y1 - y0) / ny
+    xx, yy = np.meshgrid(x, y, indexing="ij")
+    return np.stack([xx.ravel(), yy.ravel()], axis=1)
+
+
+def clear_of_walls(points, polylines, dr, clearance=0.5):
+    """Keep the points on the fluid side of every polyline and at least clearance·dr from it."""
+    keep = np.ones(len(points), dtype=bool)
+    for poly in polylines:
+        dist, side = segment_distance(points, poly)
+        keep &= (side > 0) & (dist >= clearance * dr * (1 - 1e-9))
+    return points[keep]
+
+
+def build(polylines, fluid_points, dr) -> Geometry:
+    """Assemble fluid and solid particles.
+
+    Args:
+      polylines: list of ``[P, 2]`` solid boundaries, solid on the right.
+      fluid_points: ``[F, 2]`` fluid positions (already clear of walls).
+      dr: spacing.
+    """
+    from ._state import Kind
+
+    polylines = tuple(np.asarray(p, dtype=np.float64) for p in polylines)
+    sp, sl, sn = [], [], []
+    for poly in polylines:
+        p, lay, n = wall_layers(poly, dr)
+        sp.append(p)
+        sl.append(lay)
+        sn.append(n)
+    sp = np.concatenate(sp) if sp else np.zeros((0, 2))
+    sl = np.concatenate(sl) if sl else np.zeros((0,), int)
+    sn = np.concatenate(sn) if sn else np.zeros((0, 2))
+    # where boundaries meet (separate polylines), drop solid points that duplicate another
+    order = np.argsort(sl, kind="stable")
+    sp, sl, sn = sp[order], sl[order], sn[order]
+    keep = _thin(sp, 0.5 * dr)
+    sp, sl, sn = sp[keep], sl[keep], sn[keep]
+    # no solid point may sit on the fluid side of another boundary
+    for poly in polylines:
+        dist, side = segment_distance(sp, poly)
+        ok = (side < 0) | (dist < 1e-9)
+        sp, sl, sn = sp[ok], sl[ok], sn[ok]
+    walls = sl == 0
+    wall_p, wall_n = sp[walls], sn[walls]
+    dum_p, dum_n, dum_l = sp[~walls], sn[~walls], sl[~walls]
+    fluid = np.asarray(fluid_points, dtype=np.float64).reshape(-1, 2)
+    nf, nw = len(fluid), len(wall_p)
+    position = np.concatenate([fluid, wall_p, dum_p])
+    kind = np.concatenate([np.full(nf, int(Kind.FLUID)), np.full(nw, int(Kind.WALL)),
+                           np.full(len(dum_p), int(Kind.DUMMY))])
+    normal = np.concatenate([np.zeros((nf, 2)), wall_n, dum_n])
+    mirror = np.arange(len(position))
+    if len(dum_p):
+        # the wall particle along the normal: project back by the layer offset, take the nearest
+        foot = dum_p - (dum_l[:, None] * dr) * dum_n
+        near = _nearest(foot, wall_p)
+        mirror[nf + nw:] = nf + near
+    return Geometry(position, kind.astype(np.int32), mirror.astype(np.int32), normal, dr,
+                    polylines)
+
+
+def _nearest(q, p, chunk=2048):
+    out = np.empty(len(q), dtype=np.int64)
+    for s in range(0, len(q), chunk):
+        d2 = np.sum((q[s:s + chunk, None, :] - p[None]) ** 2, axis=-1)
+        out[s:s + chunk] = np.argmin(d2, axis=1)
+    return out
+
+
+def _thin(p, radius, chunk=2048):
+    """Greedy removal of points closer than radius to an earlier kept point (order = priority)."""
+    keep = np.ones(len(p), dtype=bool)
+    if len(p) == 0:
+        return keep
+    # grid hashing keeps this O(M)
+    cell = np.floor(p / radius).astype(np.int64)
+    buckets: dict = {}
+    for i, c in enumerate(map(tuple, cell)):
+        clash = False
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for j in buckets.get((c[0] + dx, c[1] + dy), ()):
+                    if np.sum((p[i] - p[j]) ** 2) < radius * radius:
+                        clash = True
+                        break
+                if clash:
+                    break
+            if clash:
+                break
+        if clash:
+            keep[i] = False
+        else:
+            buckets.setdefault(c, []).append(i)
+    return keep
+
+
+def tank(length, wall_height, dr):
+    """Polyline of an open-top rectangular tank [0, length] × [0, wall_height]."""
+    return np.array([[0.0, wall_height], [0.0, 0.0], [length, 0.0], [length, wall_height]])

@@ -1,0 +1,110 @@
+"""SPH operators of Farmani et al. (2019), eqs. (5)-(9), on a dense pair table ``pairs[N, K]``.
+
+Every operator is a gather over the table followed by a row sum; padded slots (index N) are
+masked to zero. All particles have the same mass m = ρ0 dr², so every pair coefficient that the
+paper writes symmetrically is symmetric to the last bit (|r_ij| = |r_ji| exactly in floating
+point), which makes the PPE operator exactly symmetric.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from . import _kernels as K
+
+
+def gather(x, idx):
+    """x[idx] with the padding index N mapped to zeros."""
+    return jnp.take(x, idx, axis=0, mode="fill", fill_value=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Pairs:
+    """Geometry of the pair table at one set of positions.
+
+    Attributes:
+      idx: ``[N, K]`` neighbour indices (padding = N).
+      mask: ``[N, K]`` 1.0 on real pairs, 0.0 on padding.
+      rij: ``[N, K, 2]`` r_i − r_j.
+      r2: ``[N, K]`` |r_ij|².
+      w: ``[N, K]`` W(|r_ij|, h).
+      f: ``[N, K]`` F = W'/r, so ∇_i W_ij = rij · F.
+    """
+
+    idx: jax.Array
+    mask: jax.Array
+    rij: jax.Array
+    r2: jax.Array
+    w: jax.Array
+    f: jax.Array
+
+
+jax.tree_util.register_dataclass(Pairs, data_fields=["idx", "mask", "rij", "r2", "w", "f"],
+                                 meta_fields=[])
+
+
+def pairs(idx, position, h) -> Pairs:
+    n = position.shape[0]
+    mask = (idx < n).astype(position.dtype)
+    rij = position[:, None, :] - gather(position, idx)
+    r2 = jnp.sum(rij * rij, axis=-1) * mask
+    r = K.safe_norm(r2)
+    w = K.w(r, h) * mask
+    f = K.f(r, h) * mask
+    return Pairs(idx, mask, rij, r2, w, f)
+
+
+def summation_density(p: Pairs, m, h):
+    """ρ_i = Σ_j m_j W_ij, self term included (eqs. 5, 12, 16)."""
+    return m * (K.sigma(h) + jnp.sum(p.w, axis=1))
+
+
+def pressure_gradient(p: Pairs, m, pressure, rho):
+    """(1/ρ_i)∇P_i = Σ_j m (P_j/ρ_j² + P_i/ρ_i²) ∇_i W_ij (eq. 6). Returns ``[N, 2]``."""
+    a = pressure / rho**2
+    coef = m * (gather(a, p.idx) + a[:, None]) * p.f
+    return jnp.sum(coef[..., None] * p.rij, axis=1)
+
+
+def divergence(p: Pairs, m, velocity, rho, form: str = "difference"):
+    """∇·u_i on the pair table (eq. 7).
+
+    form="paper": ρ_i Σ_j m (u_i/ρ_i² + u_j/ρ_j²)·∇_i W_ij, as printed (eq. 7); not zero for a
+      uniform velocity near a free surface.
+    form="difference": (1/ρ_i) Σ_j m (u_j − u_i)·∇_i W_ij, exact for uniform and linear fields
+      in the bulk and zero for a rigid translation everywhere.
+    """
+    uj = gather(velocity, p.idx)
+    if form == "difference":
+        du = uj - velocity[:, None, :]
+        return m / rho * jnp.sum(jnp.sum(du * p.rij, axis=-1) * p.f, axis=1)
+    if form == "paper":
+        rho_j = jnp.where(p.mask > 0, gather(rho, p.idx), 1.0)
+        s = velocity[:, None, :] / rho[:, None, None] ** 2 + uj / rho_j[..., None] ** 2
+        s = s * p.mask[..., None]
+        return m * rho * jnp.sum(jnp.sum(s * p.rij, axis=-1) * p.f, axis=1)
+    raise ValueError(f"divergence form must be 'difference' or 'paper', got {form!r}")
+
+
+def laplacian_weights(p: Pairs, m, rho, eta):
+    """a_ij ≥ 0 with ∇·((1/ρ)∇P)_i = −Σ_j a_ij (P_i − P_j) (eq. 8).
+
+    a_ij = −8 m / (ρ_i + ρ_j)² · r_ij·∇_i W_ij / (|r_ij|² + η²); r_ij·∇_i W_ij = |r_ij|² F ≤ 0.
+    """
+    rho_sum = rho[:, None] + gather(rho, p.idx)
+    rho_sum = jnp.where(p.mask > 0, rho_sum, 1.0)
+    return -8.0 * m * p.r2 * p.f / (rho_sum**2 * (p.r2 + eta**2))
+
+
+def viscous_acceleration(p: Pairs, m, velocity, rho, mu, eta):
+    """((μ/ρ)∇²u)_i = Σ_j 4 m (μ_i + μ_j) r_ij·∇_i W_ij / ((ρ_i+ρ_j)²(|r_ij|²+η²)) u_ij (eq. 9).
+
+    With uniform μ: (μ/ρ)∇²u_i = −μ Σ_j a_ij (u_i − u_j) in terms of `laplacian_weights`.
+    Wall and dummy velocities are zero, which imposes no slip.
+    """
+    a = laplacian_weights(p, m, rho, eta)
+    du = velocity[:, None, :] - gather(velocity, p.idx)
+    return -mu * jnp.sum(a[..., None] * du, axis=1)

@@ -1,0 +1,162 @@
+"""Pressure Poisson equation (17)-(19): the operator, a reporting PCG, and a dense reference.
+
+The unknowns live on fluid and wall particles. Each dummy copies the pressure of its wall
+particle (P = E q, E the copy map), and the operator is reduced accordingly as A = Eᵀ L E: a wall
+particle's row is its own row plus the rows of its dummies. This is the Galerkin form of "two
+dummy lines mirroring the wall pressure": it keeps the kernel support of wall-adjacent fluid
+complete, imposes the wall Neumann condition through the copied pressure, and is exactly
+symmetric — copying the dummies inside a plain mat-vec (rows of L, columns of E) is not
+(TRAPS.md), and leaving the dummies out truncates the Laplacian at the wall and about doubles
+the bed pressure of a still tank.
+
+With the Laplacian of eq. (8) written as ∇·((1/ρ)∇P)_i = −(L P)_i, L P_i = Σ_j a_ij (P_i − P_j),
+a_ij = a_ji ≥ 0, and a free-surface weight s_i ∈ [0, 1] (1 inside, 0 on the free surface,
+eq. 11; 0 on dummies, which are not unknowns), the system solved is
+
+    A q = s ⊙ Eᵀ b,    A = S Eᵀ L E S + (I − S²),    P = E (s ⊙ q),    b = −(rhs of eq. 19),
+
+which for s ∈ {0, 1} is exactly the Dirichlet problem P = 0 on the free surface, and for a smooth
+s (the differentiable indicator) stays symmetric positive definite. It is SPD as long as one
+particle is Dirichlet (always, with a free surface).
+
+The solve is injected: `make_cg_solve(...)` returns ``solve(system, b, x0) -> (x, SolveInfo)``;
+`dense_solve` has the same signature for tests on small systems.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ._operators import gather
+
+
+@dataclasses.dataclass(frozen=True)
+class PPESystem:
+    """The PPE operator in matrix-free form.
+
+    Attributes:
+      idx: ``[N, K]`` pair table (padding = N).
+      a: ``[N, K]`` weights a_ij ≥ 0 (zero on padding and inactive particles).
+      s: ``[N]`` free-surface weight (0 for dummies, inactive and free-surface particles).
+      mirror: ``[N]`` the copy map E: a dummy's wall particle, every other particle itself.
+    """
+
+    idx: jax.Array
+    a: jax.Array
+    s: jax.Array
+    mirror: jax.Array
+
+    def expand(self, q):
+        """E q: dummies take the value of their wall particle."""
+        return q[self.mirror]
+
+    def reduce(self, r):
+        """Eᵀ r: each dummy's entry is added to its wall particle's (and zeroed)."""
+        return jax.ops.segment_sum(r, self.mirror, num_segments=r.shape[0])
+
+    def matvec(self, x):
+        y = self.expand(self.s * x)
+        ly = jnp.sum(self.a, axis=1) * y - jnp.sum(self.a * gather(y, self.idx), axis=1)
+        return self.s * self.reduce(ly) + (1.0 - self.s**2) * x
+
+    def diagonal(self):
+        """diag(A); the pairs inside one wall-dummy group cancel in Eᵀ L E."""
+        other = gather(self.mirror, self.idx) != self.mirror[:, None]
+        d = self.reduce(jnp.sum(self.a * other, axis=1))
+        return self.s**2 * d + (1.0 - self.s**2)
+
+
+jax.tree_util.register_dataclass(PPESystem, data_fields=["idx", "a", "s", "mirror"],
+                                 meta_fields=[])
+
+
+@dataclasses.dataclass(frozen=True)
+class SolveInfo:
+    """Diagnostics of one pressure solve: iterations, final true relative residual, converged."""
+
+    iterations: jax.Array
+    residual: jax.Array
+    converged: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    SolveInfo, data_fields=["iterations", "residual", "converged"], meta_fields=[])
+
+
+def _pcg(matvec, b, x0, dinv, rtol, maxiter):
+    """Jacobi-preconditioned CG in a while_loop; reports iterations and the true residual.
+
+    Differs from jax.scipy.sparse.linalg.cg in that it returns the iteration count and the
+    residual ||b − A x|| / ||b|| recomputed from scratch at the end (not the recursive one).
+    """
+    dot = lambda u, v: jnp.sum(u * v)  # noqa: E731
+    bnorm = jnp.sqrt(dot(b, b))
+    tol2 = (rtol * bnorm) ** 2
+    r0 = b - matvec(x0)
+    z0 = dinv * r0
+    state0 = (x0, r0, z0, dot(r0, z0), jnp.asarray(0, jnp.int32))
+
+    def cond(st):
+        _, r, _, _, k = st
+        return (dot(r, r) > tol2) & (k < maxiter)
+
+    def body(st):
+        x, r, p, rz, k = st
+        ap = matvec(p)
+        alpha = rz / dot(p, ap)
+        x = x + alpha * p
+        r = r - alpha * ap
+        z = dinv * r
+        rz_new = dot(r, z)
+        p = z + (rz_new / rz) * p
+        return x, r, p, rz_new, k + 1
+
+    x, _, _, _, k = lax.while_loop(cond, body, state0)
+    res = b - matvec(x)
+    safe = jnp.where(bnorm > 0, bnorm, 1.0)
+    rel = jnp.where(bnorm > 0, jnp.sqrt(dot(res, res)) / safe, 0.0)
+    return x, SolveInfo(k, rel, rel <= rtol * 1.0001 + 1e-30)
+
+
+def make_cg_solve(rtol: float, maxiter: int):
+    """Matrix-free PCG, differentiated implicitly by `lax.custom_linear_solve`.
+
+    The forward solve starts from ``x0`` (the previous pressure); the transposed solve used by
+    reverse mode starts from zero. (With ``symmetric=True`` jax would reuse the warm-started
+    forward solve for the adjoint, whose right-hand side is a tiny cotangent: the gradient then
+    comes out wrong; TRAPS.md.) Returns ``solve(system, b, x0) -> (x, SolveInfo)``.
+    """
+
+    def solve(system: PPESystem, b, x0):
+        dinv = 1.0 / lax.stop_gradient(system.diagonal())
+
+        def fwd(matvec, rhs):
+            return _pcg(matvec, rhs, lax.stop_gradient(x0), dinv, rtol, maxiter)
+
+        def adj(matvec, rhs):
+            return _pcg(matvec, rhs, jnp.zeros_like(rhs), dinv, rtol, maxiter)
+
+        return lax.custom_linear_solve(system.matvec, b, fwd, adj, symmetric=False, has_aux=True)
+
+    return solve
+
+
+def dense_matrix(system: PPESystem):
+    """Assemble A densely (tests and small cases only: N² memory)."""
+    n = system.s.shape[0]
+    eye = jnp.eye(n, dtype=system.a.dtype)
+    return jax.vmap(system.matvec, in_axes=1, out_axes=1)(eye)
+
+
+def dense_solve(system: PPESystem, b, x0=None):
+    """Reference solve with a dense LU factorisation; same signature as the CG solve."""
+    a = dense_matrix(system)
+    x = jnp.linalg.solve(a, b)
+    res = b - a @ x
+    bn = jnp.linalg.norm(b)
+    rel = jnp.where(bn > 0, jnp.linalg.norm(res) / jnp.where(bn > 0, bn, 1.0), 0.0)
+    return x, SolveInfo(jnp.asarray(0, jnp.int32), rel, jnp.asarray(True))

@@ -1,0 +1,64 @@
+"""Result codes: a bit mask carried through the time loop and turned into readable messages.
+
+Every step ORs its findings into ``error``; the host reads the mask between scan chunks and
+either recovers (neighbour capacities: grow and rerun the chunk from its start state) or stops
+with a `SimulationError` that names the step, the time and the cause, keeping the last good state.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class Code(enum.IntFlag):
+    OK = 0
+    NEIGHBOR_OVERFLOW = 1 << 0  # jax-md neighbour list ran out of slots (recoverable)
+    CELL_OVERFLOW = 1 << 1  # jax-md cell list ran out of slots (recoverable)
+    PAIR_OVERFLOW = 1 << 2  # the pruned 2h pair table ran out of slots (recoverable)
+    NONFINITE = 1 << 3  # NaN or Inf in positions, velocities or pressure (fatal)
+    CG_NOT_CONVERGED = 1 << 4  # the pressure solve hit its iteration limit (reported)
+    STEP_TOO_LARGE = 1 << 5  # a particle moved further in one step than the list allows (fatal)
+    LEFT_DOMAIN = 1 << 6  # a fluid particle left the neighbour-search box (fatal)
+
+
+RECOVERABLE = Code.NEIGHBOR_OVERFLOW | Code.CELL_OVERFLOW | Code.PAIR_OVERFLOW
+FATAL = Code.NONFINITE | Code.STEP_TOO_LARGE | Code.LEFT_DOMAIN
+
+MESSAGES = {
+    Code.NEIGHBOR_OVERFLOW: "the neighbour list overflowed its capacity; it is grown and the "
+    "chunk rerun (raise `capacity_multiplier` to avoid the rerun)",
+    Code.CELL_OVERFLOW: "a cell of the jax-md cell list overflowed; the cell capacity is grown "
+    "and the chunk rerun (raise `cell_capacity_factor` to avoid the rerun)",
+    Code.PAIR_OVERFLOW: "a particle had more neighbours inside 2h than the pair table holds; "
+    "it is grown and the chunk rerun (raise `pair_capacity_factor` to avoid the rerun)",
+    Code.NONFINITE: "a position, velocity or pressure became NaN or Inf: the run is unstable; "
+    "lower `cfl`, check the PPE options (source, clamp_negative_pressure) or refine dr",
+    Code.CG_NOT_CONVERGED: "the pressure solve stopped at `cg_maxiter` before reaching "
+    "`cg_rtol`; raise `cg_maxiter` or loosen `cg_rtol`",
+    Code.STEP_TOO_LARGE: "a particle moved more than `max_step_displacement` in one step, so the "
+    "neighbour list may miss pairs; lower `cfl`",
+    Code.LEFT_DOMAIN: "a fluid particle left the domain box through a wall; the walls leak: "
+    "lower `cfl` or refine dr",
+}
+
+
+def describe(code: int) -> str:
+    """One line per set bit, e.g. 'NONFINITE: a position, velocity ...'."""
+    code = Code(int(code))
+    if code == Code.OK:
+        return "OK"
+    return "; ".join(f"{c.name}: {MESSAGES[c]}" for c in Code if c and c in code)
+
+
+class SimulationError(RuntimeError):
+    """A run stopped on a fatal code. `last_good` holds the state at the start of the chunk."""
+
+    def __init__(self, code: int, step: int, time: float, last_good=None, detail: str = ""):
+        self.code = Code(int(code))
+        self.step = step
+        self.time = time
+        self.last_good = last_good
+        msg = f"simulation stopped at step {step}, t = {time:.6g} s: {describe(code)}"
+        if detail:
+            msg += f" ({detail})"
+        super().__init__(msg)

@@ -1,0 +1,220 @@
+"""Time loop: `lax.scan` chunks of steps, with host work (overflow recovery, output, progress)
+only between chunks.
+
+A chunk runs at most `chunk_steps` steps towards a target time and stops exactly on it (the
+last step is shortened), so outputs fall on the requested times. Steps after the target, or
+after a step that raised a stop bit, are no-ops (`lax.cond`), and a step that raised a stop bit
+returns the state it started from: the chunk therefore hands back the last good state.
+
+On a recoverable code (neighbour, cell or pair table overflow) the host grows what overflowed
+by `GROWTH`, warns, and continues from that last good state, so the failing step is recomputed
+with the larger table and no result ever comes from an overflowed one. On a fatal code the run
+stops with `SimulationError` (step, time, cause), keeping the last good state.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+import warnings
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _kernels as K
+from . import _neighbors as nb
+from ._results import FATAL, RECOVERABLE, Code, SimulationError, describe
+from ._state import ParticleState, Params
+from ._step import SceneConfig, StepInfo, make_step
+
+STOP = int(RECOVERABLE | FATAL)
+
+
+class CapacityWarning(UserWarning):
+    """A neighbour/cell/pair table overflowed and was grown; the affected steps were rerun."""
+
+
+class ConvergenceWarning(UserWarning):
+    """A pressure solve stopped at its iteration limit."""
+
+
+def make_chunk(step, n_steps: int, remat: bool = False):
+    """Scan `step` over at most `n_steps` steps towards ``t_target``.
+
+    Returns ``chunk(state, nbrs, params, t_target) -> (state, nbrs, code, StepInfo[n_steps])``.
+    """
+    if remat:
+        step = jax.checkpoint(step)
+
+    def chunk(state, nbrs, params, t_target):
+        dtype = state.time.dtype
+        tiny = 16 * jnp.finfo(dtype).eps * jnp.maximum(1.0, jnp.abs(t_target))
+        zero = StepInfo(jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
+                        jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.asarray(False))
+
+        def run(carry):
+            (new, nl, code), info = step(carry, params, t_target)
+            bad = (code & STOP) != 0
+            kept = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), carry[0], new)
+            info = StepInfo(info.dt, info.cg_iterations, info.cg_residual, info.v_max,
+                            info.n_surface, ~bad)
+            return (kept, nl, code), info
+
+        def body(carry, _):
+            st, _, code = carry
+            go = ((code & STOP) == 0) & (t_target - st.time > tiny)
+            return lax.cond(go, run, lambda c: (c, zero), carry)
+
+        (state, nbrs, code), infos = lax.scan(
+            body, (state, nbrs, jnp.asarray(0, jnp.int32)), None, length=n_steps)
+        return state, nbrs, code, infos
+
+    return chunk
+
+
+def count_pairs(idx: np.ndarray, position: np.ndarray, radius: float) -> int:
+    """Largest number of neighbours inside `radius` of any particle (host, from a list)."""
+    n = len(position)
+    j = np.minimum(idx, n - 1)
+    d2 = np.sum((position[:, None, :] - position[j]) ** 2, axis=-1)
+    return int(np.max(np.sum((idx < n) & (d2 < radius * radius), axis=1)))
+
+
+class Simulation:
+    """Drives one scene: allocates tables, compiles chunks once per capacity, advances in time.
+
+    Args:
+      config: static `SceneConfig`.
+      spec: `NeighborSpec` of the scene (box and cutoff).
+      state: initial `ParticleState`.
+      params: `Params` (may be replaced between calls to `advance`: no recompilation).
+      chunk_steps: steps per scan chunk.
+      pair_capacity_factor: head room of the 2h pair table over the initial maximum.
+      solve: optional injected pressure solve (see `_pressure.make_cg_solve`).
+    """
+
+    def __init__(self, config: SceneConfig, spec: nb.NeighborSpec, state: ParticleState,
+                 params: Params, chunk_steps: int = 64, pair_capacity_factor: float = 1.3,
+                 solve=None, pair_capacity: Optional[int] = None,
+                 neighbor_capacity: Optional[int] = None):
+        self.config, self.spec, self.params = config, spec, params
+        self.state = state
+        self.chunk_steps = int(chunk_steps)
+        self.solve = solve
+        self.nbrs = nb.allocate(spec, state.position, min_capacity=neighbor_capacity or 0)
+        if pair_capacity is None:
+            h = float(params.h_over_dr) * config.dr
+            n_max = count_pairs(np.asarray(self.nbrs.idx), np.asarray(state.position),
+                                K.SUPPORT * h)
+            pair_capacity = int(math.ceil(n_max * pair_capacity_factor)) + 2
+        self.pair_capacity = min(int(pair_capacity), self.nbrs.idx.shape[1])
+        self.trace_count = 0
+        self.reallocations: list = []
+        self.cg_failures = 0
+        self.history: dict = {k: [] for k in ("time", "dt", "cg_iterations", "cg_residual",
+                                               "v_max", "n_surface")}
+        self.wall_time = 0.0
+        self._compiled: dict = {}
+
+    # -- compilation --------------------------------------------------------------------------
+    def _key(self):
+        return (self.nbrs.idx.shape[1], self.nbrs.cell_list_capacity, self.pair_capacity)
+
+    def _chunk(self) -> Callable:
+        key = self._key()
+        if key not in self._compiled:
+            step = make_step(self.config, self.spec, self.pair_capacity, solve=self.solve)
+
+            def counted(*args):
+                self.trace_count += 1  # runs at trace time only
+                return make_chunk(step, self.chunk_steps)(*args)
+
+            self._compiled[key] = jax.jit(counted)
+        return self._compiled[key]
+
+    # -- recovery -----------------------------------------------------------------------------
+    def _grow(self, code: int, state: ParticleState):
+        if len(self.reallocations) >= nb.MAX_REALLOCATIONS * 4:
+            raise SimulationError(code, int(state.step), float(state.time), state,
+                                  "too many reallocations")
+        before = self._key()
+        if code & (Code.NEIGHBOR_OVERFLOW | Code.CELL_OVERFLOW):
+            self.nbrs = nb.grown(self.spec, self.nbrs, state.position, code)
+        else:
+            self.nbrs = nb.allocate(self.spec, state.position,
+                                    min_capacity=self.nbrs.idx.shape[1],
+                                    min_cell_capacity=self.nbrs.cell_list_capacity)
+        if code & Code.PAIR_OVERFLOW:
+            self.pair_capacity = int(math.ceil(self.pair_capacity * nb.GROWTH))
+            if self.pair_capacity > self.nbrs.idx.shape[1]:
+                self.nbrs = nb.allocate(self.spec, state.position,
+                                        min_capacity=self.pair_capacity,
+                                        min_cell_capacity=self.nbrs.cell_list_capacity)
+        after = self._key()
+        self.reallocations.append(dict(step=int(state.step), time=float(state.time),
+                                       code=Code(code & int(RECOVERABLE)).name, before=before,
+                                       after=after))
+        warnings.warn(
+            f"step {int(state.step)}, t = {float(state.time):.5g} s: {describe(code)}; "
+            f"capacities (neighbours, cell, pairs) {before} -> {after}; rerunning from the last "
+            "good state (recompiles once)", CapacityWarning, stacklevel=3)
+
+    # -- time loop ----------------------------------------------------------------------------
+    def advance(self, t_target: float, params: Optional[Params] = None,
+                callback: Optional[Callable] = None) -> ParticleState:
+        """Advance to exactly `t_target` (s). Returns the new state (also in `self.state`)."""
+        if params is not None:
+            self.params = params
+        if not math.isfinite(t_target):
+            raise ValueError(f"t_target must be finite, got {t_target!r}")
+        state = self.state
+        dtype = state.time.dtype
+        tgt = jnp.asarray(t_target, dtype)
+        tiny = 16 * float(jnp.finfo(dtype).eps) * max(1.0, abs(t_target))
+        grows = 0
+        while t_target - float(state.time) > tiny:
+            t0 = _time.perf_counter()
+            new, nbrs, code, infos = self._chunk()(state, self.nbrs, self.params, tgt)
+            code = int(code)
+            self.wall_time += _time.perf_counter() - t0
+            taken = np.asarray(infos.taken)
+            if taken.any():
+                self._record(infos, taken)
+            if code & int(FATAL):
+                self.state = new
+                raise SimulationError(code & int(FATAL), int(new.step), float(new.time), new)
+            if code & Code.CG_NOT_CONVERGED:
+                self.cg_failures += 1
+                warnings.warn(f"before t = {float(new.time):.5g} s: {describe(Code.CG_NOT_CONVERGED)}",
+                              ConvergenceWarning, stacklevel=2)
+            state = new
+            if code & int(RECOVERABLE):
+                grows += 1
+                if grows > nb.MAX_REALLOCATIONS:
+                    raise SimulationError(code, int(state.step), float(state.time), state,
+                                          f"still overflowing after {grows - 1} reallocations")
+                self._grow(code, state)
+                continue
+            grows = 0
+            self.nbrs = nbrs
+            self.state = state
+            if callback is not None:
+                callback(self)
+        self.state = state
+        return state
+
+    def _record(self, infos: StepInfo, taken):
+        dt = np.asarray(infos.dt)[taken]
+        t_end = float(self.state.time) if not self.history["time"] else self.history["time"][-1]
+        # times at the end of each taken step
+        self.history["time"].extend((t_end + np.cumsum(dt)).tolist())
+        self.history["dt"].extend(dt.tolist())
+        for k in ("cg_iterations", "cg_residual", "v_max", "n_surface"):
+            self.history[k].extend(np.asarray(getattr(infos, k))[taken].tolist())
+
+    @property
+    def steps(self) -> int:
+        return int(self.state.step)

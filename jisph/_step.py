@@ -1,0 +1,278 @@
+"""The ISPH step of Farmani et al. (2019), section 4, built by a factory from named pure stages.
+
+    0. neighbours   update the jax-md list (rebuild only past half the skin)
+    1. density      ρ⁰_i = Σ m W(r_i − r_j)                       (12)   [only with viscosity]
+    2. predict      u* = u + (g + (μ/ρ)∇²u) Δt,  r* = r + u* Δt     (13)-(15)
+    3. density*     prune pairs to 2h at r*; ρ*_i = Σ m W(r*_i − r*_j) (16)
+    4. surface      free-surface weight from ρ* < β (ρ0)_i         (11)
+    5. ppe          assemble (8) with source (19) and solve by CG  (17)-(19)
+    6. correct      u_{n+1} = u* − (1/ρ*)∇P Δt                     (18), (20)
+                    r_{n+1} = r_n + (u_{n+1} + u_n) Δt / 2          (21)
+    7. outflow      fluid past the open end leaves the active set
+    8. time step    Δt = cfl · dr / max(v_max, u_ref), capped       (10)
+
+`SceneConfig` holds the static choices (decided at trace time: a scene without viscosity never
+traces the viscous stage, one without an open end never traces the outflow stage). `Params`
+(calibratable physics) is an argument of the step, so a new β or μ never recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+from . import _kernels as K
+from . import _neighbors as nb
+from . import _operators as ops
+from ._pressure import PPESystem, make_cg_solve
+from ._results import Code
+from ._state import Kind, ParticleState, Params
+
+SOURCES = ("mixed", "density_invariant", "divergence_free")
+DIVERGENCE_FORMS = ("difference", "paper")
+SURFACE_RULES = ("hard", "smooth")
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """Static (trace-time) choices of a scene.
+
+    Attributes:
+      dr: initial particle spacing (m).
+      dtype: "float64" or "float32".
+      viscosity: trace the viscous term (9); False skips stage 1 and the viscous part of 2.
+      open_end_x: x beyond which fluid leaves the domain (free outfall), or None (closed).
+      source: PPE right-hand side. "density_invariant" is eq. (19) as printed,
+        (ρ0 − ρ*)/(ρ0 Δt²); "divergence_free" is ∇·u*/Δt (Cummins & Rudman 1999);
+        "mixed" (default) is ∇·u*/Δt + α (ρ0 − ρ*)/(ρ0 Δt²) with α = Params.source_relaxation
+        (Asai et al. 2012). The printed source puts the rows under the free surface into
+        tension (their summation density is ≈ 0.997 ρ0 but above β ρ0) and blows up in still
+        water (TRAPS.md); the mixed source keeps the density drift bounded and stays stable.
+      divergence_form: "difference" (default; exact for uniform flow) or "paper" (eq. 7).
+      free_surface: "hard" (eq. 11, default for forward runs) or "smooth" (differentiable
+        indicator of width Params.surface_width, for calibration of β).
+      clamp_negative_pressure: set P < 0 to 0 after the solve (a common ISPH stabiliser).
+      cg_rtol: relative residual at which CG stops.
+      cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
+      max_step_displacement: largest displacement per step, in dr, that the neighbour list
+        covers; a larger one stops the run (STEP_TOO_LARGE).
+      skin: jax-md dr_threshold in dr.
+      dt_max: upper bound of Δt (s), or None.
+    """
+
+    dr: float
+    dtype: str = "float64"
+    viscosity: bool = True
+    open_end_x: Optional[float] = None
+    source: str = "mixed"
+    divergence_form: str = "difference"
+    free_surface: str = "hard"
+    clamp_negative_pressure: bool = False
+    cg_rtol: float = 1e-6
+    cg_maxiter: int = 1000
+    max_step_displacement: float = 0.25
+    skin: float = 0.6
+    dt_max: Optional[float] = None
+
+    def __post_init__(self):
+        def need(name, value, allowed):
+            if value not in allowed:
+                raise ValueError(f"SceneConfig.{name} = {value!r}; allowed: {', '.join(allowed)}")
+
+        need("source", self.source, SOURCES)
+        need("divergence_form", self.divergence_form, DIVERGENCE_FORMS)
+        need("free_surface", self.free_surface, SURFACE_RULES)
+        need("dtype", self.dtype, ("float64", "float32"))
+        for name in ("dr", "cg_rtol", "max_step_displacement", "skin"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"SceneConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if int(self.cg_maxiter) < 1:
+            raise ValueError(f"SceneConfig.cg_maxiter must be >= 1, got {self.cg_maxiter!r}")
+
+    @property
+    def jdtype(self):
+        return jnp.float64 if self.dtype == "float64" else jnp.float32
+
+
+@dataclasses.dataclass(frozen=True)
+class StepInfo:
+    """Per-step diagnostics returned by the scan (each field ``[n_steps]`` after a chunk)."""
+
+    dt: jax.Array
+    cg_iterations: jax.Array
+    cg_residual: jax.Array
+    v_max: jax.Array
+    n_surface: jax.Array
+    taken: jax.Array  # False for the no-op steps after the chunk reached its target time
+
+
+jax.tree_util.register_dataclass(
+    StepInfo, data_fields=["dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "taken"],
+    meta_fields=[])
+
+
+def surface_weight(rho_star, rho_ref, params: Params, rule: str):
+    """Weight s_i of the interior: 1 inside the fluid, 0 on the free surface (eq. 11).
+
+    hard: s = 1[ρ* ≥ β ρ0_i]. smooth: a C¹ smoothstep of x = (ρ* − β ρ0_i)/(ε ρ0_i) over
+    −1 ≤ x ≤ 1, exactly 1 in the bulk and exactly 0 well below the threshold, which tends to the
+    hard rule as ε → 0. With the hard rule d(loss)/dβ is zero almost everywhere.
+    """
+    if rule == "hard":
+        return (rho_star >= params.beta * rho_ref).astype(rho_star.dtype)
+    x = (rho_star - params.beta * rho_ref) / (params.surface_width * rho_ref)
+    t = jnp.clip(0.5 * (x + 1.0), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, solve=None):
+    """Return ``step(carry, params, t_target) -> (carry, StepInfo)``.
+
+    ``carry = (state, nbrs, code)``; `code` is the running `Code` bit mask. `solve` is the
+    injected pressure solver ``solve(system, b, x0) -> (x, SolveInfo)`` (default: PCG).
+    """
+    if solve is None:
+        solve = make_cg_solve(config.cg_rtol, config.cg_maxiter)
+    dr = config.dr
+    step_limit = config.max_step_displacement * dr
+
+    def step(carry, params: Params, t_target):
+        state, nbrs, code = carry
+        dt = jnp.minimum(state.dt, t_target - state.time)
+        h = params.h_over_dr * dr
+        m = params.rho0 * dr * dr
+        eta = params.eta_over_h * h
+        gvec = jnp.stack([jnp.zeros_like(params.g), -params.g])
+        fluid = (state.kind == Kind.FLUID) & state.active
+        solid = state.kind != Kind.FLUID
+        x, u = state.position, state.velocity
+
+        with jax.named_scope("neighbours"):
+            nbrs = nb.update(spec, nbrs, x)
+            code = code | nb.error_bits(nbrs)
+
+        with jax.named_scope("predict"):
+            acc = jnp.broadcast_to(gvec, u.shape)
+            if config.viscosity:
+                p0 = ops.pairs(nbrs.idx, x, h)
+                rho_n = ops.summation_density(p0, m, h)  # (12)
+                rho_n = jnp.where(solid, state.rho_ref, rho_n)
+                acc = acc + ops.viscous_acceleration(p0, m, u, rho_n, params.mu, eta)  # (13)
+            u_star = jnp.where(fluid[:, None], u + acc * dt, 0.0)  # (14)
+            x_star = jnp.where(fluid[:, None], x + u_star * dt, x)  # (15)
+            moved = jnp.max(jnp.where(fluid, jnp.sum((x_star - x) ** 2, axis=1), 0.0))
+            code = code | jnp.where(moved > step_limit**2, int(Code.STEP_TOO_LARGE), 0)
+
+        with jax.named_scope("density_star"):
+            idx, over = nb.prune(nbrs.idx, x_star, state.active, K.SUPPORT * h, pair_capacity)
+            code = code | jnp.where(over, int(Code.PAIR_OVERFLOW), 0)
+            pr = ops.pairs(idx, x_star, h)
+            rho_star = ops.summation_density(pr, m, h)  # (16)
+
+        with jax.named_scope("surface"):
+            unknown = (state.kind != Kind.DUMMY) & state.active
+            s = surface_weight(rho_star, state.rho_ref, params, config.free_surface)
+            s = jnp.where(unknown, s, 0.0)  # (11)
+
+        with jax.named_scope("ppe"):
+            rho_op = jnp.where(solid, state.rho_ref, rho_star)
+            rhs = jnp.zeros_like(rho_star)
+            if config.source in ("mixed", "divergence_free"):
+                div = ops.divergence(pr, m, u_star, rho_op, config.divergence_form)
+                rhs = rhs + div / dt
+            if config.source in ("mixed", "density_invariant"):
+                alpha = 1.0 if config.source == "density_invariant" else params.source_relaxation
+                drho = (state.rho_ref - rho_star) / (state.rho_ref * dt * dt)  # (19)
+                rhs = rhs + alpha * jnp.where(solid, 0.0, drho)  # solids: support is partial
+            a = ops.laplacian_weights(pr, m, rho_op, eta)  # (8)
+            system = PPESystem(idx, a, s, state.mirror)
+            q, info = solve(system, -s * system.reduce(rhs), state.pressure)
+            pressure = system.expand(s * q)  # dummies copy their wall particle
+            if config.clamp_negative_pressure:
+                pressure = jnp.maximum(pressure, 0.0)
+            code = code | jnp.where(info.converged, 0, int(Code.CG_NOT_CONVERGED))
+
+        with jax.named_scope("correct"):
+            grad_p = ops.pressure_gradient(pr, m, pressure, rho_op)  # (6)
+            u_new = jnp.where(fluid[:, None], u_star - grad_p * dt, 0.0)  # (18), (20)
+            x_new = jnp.where(fluid[:, None], x + 0.5 * (u_new + u) * dt, x)  # (21)
+
+        active = state.active
+        if config.open_end_x is not None:
+            with jax.named_scope("outflow"):
+                left = fluid & (x_new[:, 0] > config.open_end_x)
+                active = active & ~left
+                u_new = jnp.where(left[:, None], 0.0, u_new)
+                x_new = jnp.where(left[:, None], x, x_new)  # parked where it was last inside
+
+        with jax.named_scope("time_step"):
+            live = fluid & active
+            speed2 = jnp.where(live, jnp.sum(u_new * u_new, axis=1), 0.0)
+            v_max = jnp.sqrt(jnp.max(speed2))
+            dt_next = params.cfl * dr / jnp.maximum(v_max, params.u_ref)  # (10)
+            dt_next = jnp.minimum(dt_next, 0.25 * jnp.sqrt(h / params.g))  # body-force limit
+            if config.viscosity:
+                dt_next = jnp.minimum(dt_next, 0.125 * h * h * params.rho0 / jnp.maximum(
+                    params.mu, 1e-30))
+            if config.dt_max is not None:
+                dt_next = jnp.minimum(dt_next, config.dt_max)
+            dt_next = jax.lax.stop_gradient(dt_next)
+
+        with jax.named_scope("checks"):
+            finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(u_new))
+                      & jnp.all(jnp.isfinite(pressure)))
+            code = code | jnp.where(finite, 0, int(Code.NONFINITE))
+            lo = jnp.asarray(spec.origin, x_new.dtype)
+            hi = lo + jnp.asarray(spec.box, x_new.dtype)
+            out = jnp.any(live & jnp.any((x_new < lo) | (x_new >= hi), axis=1))
+            code = code | jnp.where(out, int(Code.LEFT_DOMAIN), 0)
+
+        new = state.replace(
+            position=x_new, velocity=u_new, pressure=pressure, density=rho_star,
+            active=active, time=state.time + dt, dt=dt_next.astype(state.dt.dtype),
+            step=state.step + 1,
+        )
+        info_out = StepInfo(dt, info.iterations, info.residual, v_max,
+                            jnp.sum((s < 0.5) & fluid).astype(jnp.int32), jnp.asarray(True))
+        return (new, nbrs, code), info_out
+
+    return step
+
+
+def initial_state(geometry, params: Params, config: SceneConfig, velocity=None,
+                  reference_density: str = "lattice") -> ParticleState:
+    """Particle state at t = 0 from a `Geometry`.
+
+    reference_density: "lattice" (default) sets (ρ0)_i to the summation density of a full
+    lattice at the initial spacing for every particle; "initial" gives each fluid particle its
+    own initial summation density (the paper's "allocated" density, one reading of eq. 11).
+    """
+    dtype = config.jdtype
+    n = len(geometry.position)
+    pos = jnp.asarray(geometry.position, dtype)
+    kind = jnp.asarray(geometry.kind, jnp.int32)
+    rho_lat = K.lattice_density(params.h_over_dr.astype(dtype), params.rho0.astype(dtype))
+    rho_ref = jnp.full((n,), rho_lat, dtype)
+    if reference_density == "initial":
+        h = float(params.h_over_dr) * config.dr
+        d = pos[:, None, :] - pos[None, :, :] if n <= 4000 else None
+        if d is None:
+            raise ValueError("reference_density='initial' is implemented for N <= 4000 only")
+        r = K.safe_norm(jnp.sum(d * d, -1))
+        rho0_i = float(params.rho0) * config.dr**2 * jnp.sum(K.w(r, h), axis=1)
+        rho_ref = jnp.where(kind == Kind.FLUID, rho0_i, rho_ref)
+    elif reference_density != "lattice":
+        raise ValueError(
+            f"reference_density = {reference_density!r}; allowed: lattice, initial")
+    vel = jnp.zeros((n, 2), dtype) if velocity is None else jnp.asarray(velocity, dtype)
+    dt0 = float(params.cfl) * config.dr / float(params.u_ref)
+    return ParticleState(
+        position=pos, velocity=vel, pressure=jnp.zeros((n,), dtype),
+        density=rho_ref, rho_ref=rho_ref, kind=kind,
+        active=jnp.ones((n,), bool), mirror=jnp.asarray(geometry.mirror, jnp.int32),
+        time=jnp.asarray(0.0, dtype), dt=jnp.asarray(dt0, dtype),
+        step=jnp.asarray(0, jnp.int32),
+    )
