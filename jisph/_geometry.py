@@ -91,22 +91,36 @@ def offset_path(poly, d, dr, max_miter_turn_deg=100.0):
             arc = p[k] + d * rad
             ends[k - 1], starts[k] = arc[0], arc[-1]
             arcs[k] = (arc, rad)
-    pts, nrms = [starts[0]], [nrm[0]]
+    pieces = []
+    for k in range(ns):
+        if arcs[k] is not None:
+            pieces.append(arcs[k])
+        if np.dot(ends[k] - starts[k], dirs[k]) > 1e-12:  # a piece cut away by two mitres
+            pieces.append((np.stack([starts[k], ends[k]]), np.stack([nrm[k], nrm[k]])))
+    pts, nrms = [], []
 
-    def add_piece(q, n):
+    def sample(q, n, si):
         seg = np.linalg.norm(np.diff(q, axis=0), axis=1)
         s = np.concatenate([[0.0], np.cumsum(seg)])
-        m = max(1, int(round(s[-1] / dr)))
-        si = np.arange(1, m + 1) * s[-1] / m
         pts.extend(np.stack([np.interp(si, s, q[:, 0]), np.interp(si, s, q[:, 1])], 1))
         nn = np.stack([np.interp(si, s, n[:, 0]), np.interp(si, s, n[:, 1])], 1)
         nrms.extend(nn / np.linalg.norm(nn, axis=1, keepdims=True))
+        return s[-1]
 
-    for k in range(ns):
-        if arcs[k] is not None:
-            add_piece(*arcs[k])
-        if np.dot(ends[k] - starts[k], dirs[k]) > 1e-12:  # a piece cut away by two mitres
-            add_piece(np.stack([starts[k], ends[k]]), np.stack([nrm[k], nrm[k]]))
+    for i, (q, n) in enumerate(pieces):
+        length = float(np.sum(np.linalg.norm(np.diff(q, axis=0), axis=1)))
+        first, last = i == 0, i == len(pieces) - 1
+        if first and not last and len(pieces) > 1:
+            # open start: exact spacing dr measured back from the first joint
+            si = length - np.arange(int(np.floor(length / dr + 1e-9)) + 1) * dr
+            sample(q, n, si[::-1])
+        elif last and not first:
+            # open end: exact spacing dr from the last joint (the joint itself is already in)
+            sample(q, n, np.arange(1, int(np.floor(length / dr + 1e-9)) + 1) * dr)
+        else:
+            m = max(1, int(round(length / dr)))
+            start = 0 if first else 1
+            sample(q, n, np.arange(start, m + 1) * length / m)
     return np.array(pts), np.array(nrms)
 
 

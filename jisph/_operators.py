@@ -108,3 +108,15 @@ def viscous_acceleration(p: Pairs, m, velocity, rho, mu, eta):
     a = laplacian_weights(p, m, rho, eta)
     du = velocity[:, None, :] - gather(velocity, p.idx)
     return -mu * jnp.sum(a[..., None] * du, axis=1)
+
+
+def concentration_gradient(p: Pairs, m, rho, h, dr, r_tensile=0.2, n_tensile=4):
+    """∇C_i = Σ_j (m/ρ_j) (1 + R (W_ij/W(dr))^n) ∇_i W_ij, Lind et al. (2012), eq. (17)-(18).
+
+    The bracket (R = 0.2, n = 4) is their anti-clustering correction. Returns ``[N, 2]``.
+    """
+    rho_j = jnp.where(p.mask > 0, gather(rho, p.idx), 1.0)
+    w_dr = K.w(jnp.asarray(dr, p.w.dtype), h)
+    corr = 1.0 + r_tensile * (p.w / w_dr) ** n_tensile
+    coef = (m / rho_j) * corr * p.f * p.mask
+    return jnp.sum(coef[..., None] * p.rij, axis=1)

@@ -75,6 +75,68 @@ jax.tree_util.register_dataclass(PPESystem, data_fields=["idx", "a", "s", "mirro
 
 
 @dataclasses.dataclass(frozen=True)
+class ProjectionSystem:
+    """Exact discrete projection: the PPE written as D(G P) with the SPH gradient G of eq. (6)
+    and the difference divergence D, the pair for which D = −Gᵀ in the mass inner product.
+
+    With π = P/ρ², (G π)_i = m Σ_j (π_i + π_j) r_ij F_ij is eq. (6) on fluid rows and
+    (Gᵀ w)_k = −m Σ_j (w_j − w_k)·r_kj F_kj = −ρ_k D_k(w), so D_k(G P) = rhs_k reads
+    (Gᵀ G π)_k = −ρ_k rhs_k: symmetric positive semidefinite by construction, and the corrected
+    velocity u* − Δt G P satisfies the discrete continuity equation exactly on every unknown
+    particle. The Brookshaw form (8) approximates D∘G only in the bulk: at a free surface or
+    a wall its truncated support puts the still-water pressure gradient 1.5× off (measured),
+    which keeps a still tank moving. Reduced by the dummy copy map E and the free-surface weight
+    exactly as `PPESystem`; the Dirichlet rows are scaled by diag(GᵀG) for conditioning.
+
+    Attributes:
+      idx, mirror, s: as in `PPESystem`.
+      g: ``[N, K, 2]`` m r_ij F_ij on the pair table.
+      fluid: ``[N]`` 1.0 on active fluid rows of G (whose velocity is corrected), else 0.
+    """
+
+    idx: jax.Array
+    g: jax.Array
+    fluid: jax.Array
+    s: jax.Array
+    mirror: jax.Array
+
+    expand = PPESystem.expand
+    reduce = PPESystem.reduce
+
+    def gradient(self, pi):
+        """(G π)_i on every row (eq. 6 with π = P/ρ²)."""
+        pij = pi[:, None] + gather(pi, self.idx)
+        return jnp.sum(pij[..., None] * self.g, axis=1)
+
+    def gradient_transpose(self, w):
+        w = w * self.fluid[:, None]
+        dw = gather(w, self.idx) - w[:, None, :]
+        return -jnp.sum(jnp.sum(dw * self.g, axis=-1), axis=1)
+
+    def _bdiag(self):
+        fj = gather(self.fluid, self.idx)
+        off = jnp.sum(fj * jnp.sum(self.g * self.g, axis=-1), axis=1)
+        own = self.fluid * jnp.sum(jnp.sum(self.g, axis=1) ** 2, axis=-1)
+        return self.reduce(off + own)
+
+    def matvec(self, x):
+        y = self.expand(self.s * x)
+        by = self.gradient_transpose(self.gradient(y) * self.fluid[:, None])
+        return self.s * self.reduce(by) + (1.0 - self.s**2) * lax.stop_gradient(self._dscale()) * x
+
+    def _dscale(self):
+        d = self._bdiag()
+        return jnp.where(d > 0, d, 1.0)
+
+    def diagonal(self):
+        return self.s**2 * self._bdiag() + (1.0 - self.s**2) * self._dscale()
+
+
+jax.tree_util.register_dataclass(
+    ProjectionSystem, data_fields=["idx", "g", "fluid", "s", "mirror"], meta_fields=[])
+
+
+@dataclasses.dataclass(frozen=True)
 class SolveInfo:
     """Diagnostics of one pressure solve: iterations, final true relative residual, converged."""
 

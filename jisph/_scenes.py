@@ -52,7 +52,8 @@ def _params(params, depth, dtype, **over):
     return params.astype(dtype)
 
 
-def still_tank(length=1.0, depth=0.5, dr=0.02, wall_height=None, params=None, **config_kw):
+def still_tank(length=1.0, depth=0.5, dr=0.02, wall_height=None, params=None,
+               reference_density="lattice", **config_kw):
     """Water at rest, `depth` deep, in an open-top tank of the given length."""
     config = SceneConfig(dr=dr, **config_kw)
     params = _params(params, depth, config.jdtype)
@@ -61,7 +62,8 @@ def still_tank(length=1.0, depth=0.5, dr=0.02, wall_height=None, params=None, **
     fluid = geo.lattice_block(0.0, length, 0.0, depth, dr)
     g = geo.build([poly], geo.clear_of_walls(fluid, [poly], dr), dr)
     spec = neighbor_spec(g, params, config, headroom=0.5 * depth)
-    return Scene(config, spec, g, params, initial_state(g, params, config))
+    return Scene(config, spec, g, params,
+                 initial_state(g, params, config, reference_density=reference_density))
 
 
 def column_collapse(a=0.1, height_ratio=2.0, tank_length=None, dr=0.005, params=None,

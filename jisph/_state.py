@@ -97,6 +97,7 @@ class Params:
         the scene asks for the smooth indicator; the hard rule (11) is ε → 0).
       source_relaxation: α of the mixed PPE source (weight of the density-invariant term).
       u_ref: velocity floor (m/s) in eq. (10), guarding v_max = 0 at start; typically sqrt(g H).
+      shift_coefficient: A of the particle shift δr = −A h² ∇C per step (Lind et al. 2012).
     """
 
     beta: Array
@@ -109,6 +110,7 @@ class Params:
     surface_width: Array
     source_relaxation: Array
     u_ref: Array
+    shift_coefficient: Array
 
     @classmethod
     def create(
@@ -124,6 +126,7 @@ class Params:
         surface_width=0.01,
         source_relaxation=0.05,
         u_ref=1.0,
+        shift_coefficient=0.01,
         dtype=jnp.float64,
     ) -> "Params":
         """Build `Params` from floats with the paper's defaults (section 3 and 5)."""
@@ -131,6 +134,7 @@ class Params:
             beta=beta, mu=mu, rho0=rho0, g=g, cfl=cfl, h_over_dr=h_over_dr,
             eta_over_h=eta_over_h, surface_width=surface_width,
             source_relaxation=source_relaxation, u_ref=u_ref,
+            shift_coefficient=shift_coefficient,
         )
         for name, v in values.items():
             try:
@@ -146,6 +150,8 @@ class Params:
         _check_positive("eta_over_h", eta_over_h)
         _check_positive("surface_width", surface_width)
         _check_positive("u_ref", u_ref)
+        if float(shift_coefficient) < 0:
+            raise ValueError(f"Params.shift_coefficient must be >= 0, got {shift_coefficient!r}")
         if float(mu) < 0:
             raise ValueError(f"Params.mu must be >= 0, got {mu!r}")
         if float(g) < 0:

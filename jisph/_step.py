@@ -27,13 +27,14 @@ import jax.numpy as jnp
 from . import _kernels as K
 from . import _neighbors as nb
 from . import _operators as ops
-from ._pressure import PPESystem, make_cg_solve
+from ._pressure import PPESystem, ProjectionSystem, make_cg_solve
 from ._results import Code
 from ._state import Kind, ParticleState, Params
 
 SOURCES = ("mixed", "density_invariant", "divergence_free")
 DIVERGENCE_FORMS = ("difference", "paper")
 SURFACE_RULES = ("hard", "smooth")
+LAPLACIANS = ("projection", "brookshaw")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,9 +52,21 @@ class SceneConfig:
         (Asai et al. 2012). The printed source puts the rows under the free surface into
         tension (their summation density is ≈ 0.997 ρ0 but above β ρ0) and blows up in still
         water (TRAPS.md); the mixed source keeps the density drift bounded and stays stable.
-      divergence_form: "difference" (default; exact for uniform flow) or "paper" (eq. 7).
+      laplacian: the PPE operator. "brookshaw" is eq. (8) as printed; "projection" (default) is
+        D(G P) with the gradient (6) and its adjoint divergence, so the projection is exact
+        (see `_pressure.ProjectionSystem`; eq. (8) leaves a still tank moving).
+      divergence_form: "difference" (default; exact for uniform flow) or "paper" (eq. 7);
+        used for the source with the "brookshaw" operator (the projection operator implies the
+        difference form).
       free_surface: "hard" (eq. 11, default for forward runs) or "smooth" (differentiable
         indicator of width Params.surface_width, for calibration of β).
+      wall_unknowns: which wall particles carry a pressure unknown. "wetted" (default): those
+        with a fluid neighbour inside 2h, the others are P = 0; "density": the rule (11)
+        applied to walls as to fluid (a wall at the water line then flips between the two).
+      shifting: Fickian particle shifting (Lind et al. 2012) after the correction, tangential
+        only on free-surface particles, with coefficient Params.shift_coefficient; without it
+        particle-scale swirls near the free-surface/wall corners grow exponentially (≈ e-fold
+        per 0.07 s in a still tank at dr = 0.02, measured).
       clamp_negative_pressure: set P < 0 to 0 after the solve (a common ISPH stabiliser).
       cg_rtol: relative residual at which CG stops.
       cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
@@ -68,6 +81,9 @@ class SceneConfig:
     viscosity: bool = True
     open_end_x: Optional[float] = None
     source: str = "mixed"
+    laplacian: str = "projection"
+    wall_unknowns: str = "wetted"
+    shifting: bool = True
     divergence_form: str = "difference"
     free_surface: str = "hard"
     clamp_negative_pressure: bool = False
@@ -84,6 +100,11 @@ class SceneConfig:
 
         need("source", self.source, SOURCES)
         need("divergence_form", self.divergence_form, DIVERGENCE_FORMS)
+        need("laplacian", self.laplacian, LAPLACIANS)
+        need("wall_unknowns", self.wall_unknowns, ("density", "wetted"))
+        if self.laplacian == "projection" and self.divergence_form != "difference":
+            raise ValueError("SceneConfig.divergence_form must be 'difference' with "
+                             "laplacian='projection' (its adjoint pair)")
         need("free_surface", self.free_surface, SURFACE_RULES)
         need("dtype", self.dtype, ("float64", "float32"))
         for name in ("dr", "cg_rtol", "max_step_displacement", "skin"):
@@ -174,7 +195,11 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
 
         with jax.named_scope("surface"):
             unknown = (state.kind != Kind.DUMMY) & state.active
-            s = surface_weight(rho_star, state.rho_ref, params, config.free_surface)
+            rho_lat = K.lattice_density(params.h_over_dr, params.rho0)
+            s = surface_weight(rho_star, rho_lat, params, config.free_surface)
+            if config.wall_unknowns == "wetted":
+                wet = jnp.any(ops.gather(fluid, idx), axis=1)
+                s = jnp.where(solid, wet.astype(s.dtype), s)
             s = jnp.where(unknown, s, 0.0)  # (11)
 
         with jax.named_scope("ppe"):
@@ -187,10 +212,17 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
                 alpha = 1.0 if config.source == "density_invariant" else params.source_relaxation
                 drho = (state.rho_ref - rho_star) / (state.rho_ref * dt * dt)  # (19)
                 rhs = rhs + alpha * jnp.where(solid, 0.0, drho)  # solids: support is partial
-            a = ops.laplacian_weights(pr, m, rho_op, eta)  # (8)
-            system = PPESystem(idx, a, s, state.mirror)
-            q, info = solve(system, -s * system.reduce(rhs), state.pressure)
-            pressure = system.expand(s * q)  # dummies copy their wall particle
+            if config.laplacian == "brookshaw":
+                a = ops.laplacian_weights(pr, m, rho_op, eta)  # (8)
+                system = PPESystem(idx, a, s, state.mirror)
+                q, info = solve(system, -s * system.reduce(rhs), state.pressure)
+                pressure = system.expand(s * q)  # dummies copy their wall particle
+            else:
+                gm = m * pr.f[..., None] * pr.rij
+                system = ProjectionSystem(idx, gm, fluid.astype(gm.dtype), s, state.mirror)
+                b = -s * system.reduce(rho_op * rhs)
+                q, info = solve(system, b, state.pressure / rho_op**2)
+                pressure = system.expand(s * q) * rho_op**2  # P = ρ² π; dummies copy walls
             if config.clamp_negative_pressure:
                 pressure = jnp.maximum(pressure, 0.0)
             code = code | jnp.where(info.converged, 0, int(Code.CG_NOT_CONVERGED))
@@ -199,6 +231,19 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             grad_p = ops.pressure_gradient(pr, m, pressure, rho_op)  # (6)
             u_new = jnp.where(fluid[:, None], u_star - grad_p * dt, 0.0)  # (18), (20)
             x_new = jnp.where(fluid[:, None], x + 0.5 * (u_new + u) * dt, x)  # (21)
+
+        if config.shifting:
+            with jax.named_scope("shift"):
+                grad_c = ops.concentration_gradient(pr, m, rho_op, h, dr)
+                shift = -params.shift_coefficient * h * h * grad_c
+                surf = (s < 0.5)[:, None]
+                nrm = grad_c / jnp.sqrt(jnp.sum(grad_c**2, axis=1, keepdims=True) + 1e-30)
+                tangential = shift - jnp.sum(shift * nrm, axis=1, keepdims=True) * nrm
+                shift = jnp.where(surf, tangential, shift)
+                cap = 0.1 * dr
+                size = jnp.sqrt(jnp.sum(shift**2, axis=1, keepdims=True) + 1e-30)
+                shift = shift * jnp.minimum(1.0, cap / size)
+                x_new = jnp.where(fluid[:, None], x_new + shift, x_new)
 
         active = state.active
         if config.open_end_x is not None:
