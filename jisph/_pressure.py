@@ -210,7 +210,7 @@ def make_cg_solve(rtol: float, maxiter: int):
 def dense_matrix(system: PPESystem):
     """Assemble A densely (tests and small cases only: N² memory)."""
     n = system.s.shape[0]
-    eye = jnp.eye(n, dtype=system.a.dtype)
+    eye = jnp.eye(n, dtype=system.s.dtype)
     return jax.vmap(system.matvec, in_axes=1, out_axes=1)(eye)
 
 

@@ -76,7 +76,7 @@ def column_collapse(a=0.1, height_ratio=2.0, tank_length=None, dr=0.005, params=
     poly = geo.tank(tank_length, 1.2 * height, dr)
     fluid = geo.lattice_block(0.0, a, 0.0, height, dr)
     g = geo.build([poly], geo.clear_of_walls(fluid, [poly], dr), dr)
-    spec = neighbor_spec(g, params, config, headroom=0.5 * height)
+    spec = neighbor_spec(g, params, config, headroom=2.0 * height)
     return Scene(config, spec, g, params, initial_state(g, params, config))
 
 

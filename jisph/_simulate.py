@@ -94,6 +94,8 @@ class Simulation:
       chunk_steps: steps per scan chunk.
       pair_capacity_factor: head room of the 2h pair table over the initial maximum.
       solve: optional injected pressure solve (see `_pressure.make_cg_solve`).
+      pair_capacity: start with this many 2h-pair slots (default: from the initial state).
+      neighbor_capacity: start with this many neighbour-list slots (testing the recovery).
     """
 
     def __init__(self, config: SceneConfig, spec: nb.NeighborSpec, state: ParticleState,
@@ -104,7 +106,14 @@ class Simulation:
         self.state = state
         self.chunk_steps = int(chunk_steps)
         self.solve = solve
-        self.nbrs = nb.allocate(spec, state.position, min_capacity=neighbor_capacity or 0)
+        self.nbrs = nb.allocate(spec, state.position)
+        if neighbor_capacity is not None and neighbor_capacity < self.nbrs.idx.shape[1]:
+            # testing aid: start with too few slots; the first update rebuilds and overflows
+            import dataclasses as _dc
+
+            k = int(neighbor_capacity)
+            self.nbrs = _dc.replace(self.nbrs, idx=self.nbrs.idx[:, :k], max_occupancy=k,
+                                    reference_position=self.nbrs.reference_position + 1e3)
         if pair_capacity is None:
             h = float(params.h_over_dr) * config.dr
             n_max = count_pairs(np.asarray(self.nbrs.idx), np.asarray(state.position),
@@ -183,7 +192,9 @@ class Simulation:
             taken = np.asarray(infos.taken)
             if taken.any():
                 self._record(infos, taken)
-            if code & int(FATAL):
+            # a step that overflowed a table also computed its other checks from an incomplete
+            # table: recover first, and judge the step again once it has been rerun
+            if code & int(FATAL) and not code & int(RECOVERABLE):
                 self.state = new
                 raise SimulationError(code & int(FATAL), int(new.step), float(new.time), new)
             if code & Code.CG_NOT_CONVERGED:

@@ -204,25 +204,10 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
 
         with jax.named_scope("ppe"):
             rho_op = jnp.where(solid, state.rho_ref, rho_star)
-            rhs = jnp.zeros_like(rho_star)
-            if config.source in ("mixed", "divergence_free"):
-                div = ops.divergence(pr, m, u_star, rho_op, config.divergence_form)
-                rhs = rhs + div / dt
-            if config.source in ("mixed", "density_invariant"):
-                alpha = 1.0 if config.source == "density_invariant" else params.source_relaxation
-                drho = (state.rho_ref - rho_star) / (state.rho_ref * dt * dt)  # (19)
-                rhs = rhs + alpha * jnp.where(solid, 0.0, drho)  # solids: support is partial
-            if config.laplacian == "brookshaw":
-                a = ops.laplacian_weights(pr, m, rho_op, eta)  # (8)
-                system = PPESystem(idx, a, s, state.mirror)
-                q, info = solve(system, -s * system.reduce(rhs), state.pressure)
-                pressure = system.expand(s * q)  # dummies copy their wall particle
-            else:
-                gm = m * pr.f[..., None] * pr.rij
-                system = ProjectionSystem(idx, gm, fluid.astype(gm.dtype), s, state.mirror)
-                b = -s * system.reduce(rho_op * rhs)
-                q, info = solve(system, b, state.pressure / rho_op**2)
-                pressure = system.expand(s * q) * rho_op**2  # P = ρ² π; dummies copy walls
+            system, b, x0, scale = assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s,
+                                                fluid, params, dt, m, eta)
+            q, info = solve(system, b, x0)
+            pressure = system.expand(s * q) * scale  # dummies copy their wall particle
             if config.clamp_negative_pressure:
                 pressure = jnp.maximum(pressure, 0.0)
             code = code | jnp.where(info.converged, 0, int(Code.CG_NOT_CONVERGED))
@@ -286,6 +271,31 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
 
     return step
 
+
+
+def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, dt, m, eta):
+    """The PPE (17)-(19) at the predicted positions: ``(system, b, x0, scale)``.
+
+    Solve ``system.matvec(q) = b`` (from ``x0``); the pressure is
+    ``system.expand(s * q) * scale``.
+    """
+    solid = state.kind != Kind.FLUID
+    rhs = jnp.zeros_like(rho_star)
+    if config.source in ("mixed", "divergence_free"):
+        div = ops.divergence(pr, m, u_star, rho_op, config.divergence_form)
+        rhs = rhs + div / dt
+    if config.source in ("mixed", "density_invariant"):
+        alpha = 1.0 if config.source == "density_invariant" else params.source_relaxation
+        drho = (state.rho_ref - rho_star) / (state.rho_ref * dt * dt)  # (19)
+        rhs = rhs + alpha * jnp.where(solid, 0.0, drho)  # solids: their support is partial
+    if config.laplacian == "brookshaw":
+        a = ops.laplacian_weights(pr, m, rho_op, eta)  # (8)
+        system = PPESystem(pr.idx, a, s, state.mirror)
+        return system, -s * system.reduce(rhs), state.pressure, jnp.ones_like(rho_op)
+    gm = m * pr.f[..., None] * pr.rij
+    system = ProjectionSystem(pr.idx, gm, fluid.astype(gm.dtype), s, state.mirror)
+    b = -s * system.reduce(rho_op * rhs)
+    return system, b, state.pressure / rho_op**2, rho_op**2  # unknown π = P / ρ²
 
 def initial_state(geometry, params: Params, config: SceneConfig, velocity=None,
                   reference_density: str = "lattice") -> ParticleState:

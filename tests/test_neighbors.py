@@ -1,0 +1,80 @@
+"""Neighbour search against brute force, and overflow recovery that changes nothing."""
+
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jisph
+from jisph import _neighbors as nb
+
+
+def brute_pairs(x, radius, include):
+    d2 = np.sum((x[:, None, :] - x[None, :, :]) ** 2, axis=-1)
+    ok = (d2 < radius**2) & include[:, None] & include[None, :]
+    np.fill_diagonal(ok, False)
+    return {(i, j) for i, j in zip(*np.nonzero(ok))}
+
+
+def table_pairs(idx):
+    n = idx.shape[0]
+    return {(i, int(j)) for i in range(n) for j in idx[i] if j < n}
+
+
+@pytest.mark.parametrize("layout", ["random", "lattice", "scene"])
+def test_pairs_equal_brute_force(layout, small_tank):
+    rng = np.random.default_rng(1)
+    dr = 0.02
+    if layout == "random":
+        x = rng.uniform(0.0, 0.5, size=(600, 2))
+    elif layout == "lattice":
+        g = np.arange(0, 0.5, dr) + dr / 2
+        x = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2) + rng.normal(0, 0.05 * dr, (625, 2))
+    else:
+        x = np.asarray(small_tank.state.position)
+    h = 1.2 * dr
+    spec = nb.NeighborSpec(origin=tuple(x.min(0) - 0.1), box=tuple(x.max(0) - x.min(0) + 0.2),
+                           r_cutoff=2 * h + 0.5 * dr, skin=0.6 * dr)
+    nbrs = nb.allocate(spec, jnp.asarray(x))
+    include = np.ones(len(x), bool)
+    include[::7] = False  # inactive particles drop out of the pruned table
+    cap = nb.NeighborSpec  # noqa: F841
+    idx, over = nb.prune(nbrs.idx, jnp.asarray(x), jnp.asarray(include), 2 * h, 64)
+    assert not bool(over)
+    assert table_pairs(np.asarray(idx)) == brute_pairs(x, 2 * h, include)
+    # the raw jax-md list holds every pair inside its own cutoff
+    raw = table_pairs(np.asarray(nbrs.idx))
+    assert brute_pairs(x, spec.r_cutoff, np.ones(len(x), bool)) <= raw
+
+
+def test_prune_reports_overflow():
+    x = np.random.default_rng(2).uniform(0, 0.1, size=(200, 2))
+    spec = nb.NeighborSpec(origin=(-0.1, -0.1), box=(0.3, 0.3), r_cutoff=0.03, skin=0.005)
+    nbrs = nb.allocate(spec, jnp.asarray(x))
+    _, over = nb.prune(nbrs.idx, jnp.asarray(x), jnp.ones(200, bool), 0.03, 3)
+    assert bool(over)
+
+
+def _collapse():
+    return jisph.column_collapse(a=0.05, dr=0.005, tank_length=0.25)
+
+
+def test_forced_overflow_recovers_with_same_trajectory():
+    t_end = 0.03
+    ample = _collapse().simulation(chunk_steps=32)
+    ref = ample.advance(t_end)
+    assert not ample.reallocations
+    tiny = _collapse().simulation(chunk_steps=32, pair_capacity=6, neighbor_capacity=8)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        got = tiny.advance(t_end)
+    kinds = {r["code"] for r in tiny.reallocations}
+    assert any("PAIR_OVERFLOW" in k for k in kinds)
+    assert any("NEIGHBOR_OVERFLOW" in k for k in kinds)
+    assert any(issubclass(x.category, jisph.CapacityWarning) for x in w)
+    assert int(got.step) == int(ref.step)
+    np.testing.assert_allclose(np.asarray(got.position), np.asarray(ref.position),
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(got.pressure), np.asarray(ref.pressure),
+                               rtol=1e-6, atol=1e-3)
