@@ -47,11 +47,12 @@ class SceneConfig:
       viscosity: trace the viscous term (9); False skips stage 1 and the viscous part of 2.
       open_end_x: x beyond which fluid leaves the domain (free outfall), or None (closed).
       source: PPE right-hand side. "density_invariant" is eq. (19) as printed,
-        (ρ0 − ρ*)/(ρ0 Δt²); "divergence_free" is ∇·u*/Δt (Cummins & Rudman 1999);
-        "mixed" (default) is ∇·u*/Δt + α (ρ0 − ρ*)/(ρ0 Δt²) with α = Params.source_relaxation
-        (Asai et al. 2012). The printed source puts the rows under the free surface into
-        tension (their summation density is ≈ 0.997 ρ0 but above β ρ0) and blows up in still
-        water (TRAPS.md); the mixed source keeps the density drift bounded and stays stable.
+        (ρ0 − ρ*)/(ρ0 Δt²); "divergence_free" (default) is ∇·u*/Δt (Cummins & Rudman 1999);
+        "mixed" is ∇·u*/Δt + α (ρ0 − ρ*)/(ρ0 Δt²) with α = Params.source_relaxation (Asai et
+        al. 2012). Measured in a still tank (dr = 0.02): the printed source puts the rows under
+        the free surface into tension (their summation density is 0.997 ρ0, above β ρ0) and
+        blows up within 0.5 s; "mixed" with the projection operator excites its near-null
+        (particle-scale) modes and blows up in one step; "divergence_free" stays bounded.
       laplacian: the PPE operator. "brookshaw" is eq. (8) as printed; "projection" (default) is
         D(G P) with the gradient (6) and its adjoint divergence, so the projection is exact
         (see `_pressure.ProjectionSystem`; eq. (8) leaves a still tank moving).
@@ -64,9 +65,9 @@ class SceneConfig:
         with a fluid neighbour inside 2h, the others are P = 0; "density": the rule (11)
         applied to walls as to fluid (a wall at the water line then flips between the two).
       shifting: Fickian particle shifting (Lind et al. 2012) after the correction, tangential
-        only on free-surface particles, with coefficient Params.shift_coefficient; without it
-        particle-scale swirls near the free-surface/wall corners grow exponentially (≈ e-fold
-        per 0.07 s in a still tank at dr = 0.02, measured).
+        only on free-surface particles, coefficient Params.shift_coefficient. Off by default:
+        in the still tank it did not stop the growth of particle-scale swirls at the
+        free-surface/wall corners (A = 0.01 and 0.1 measured).
       clamp_negative_pressure: set P < 0 to 0 after the solve (a common ISPH stabiliser).
       cg_rtol: relative residual at which CG stops.
       cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
@@ -80,10 +81,10 @@ class SceneConfig:
     dtype: str = "float64"
     viscosity: bool = True
     open_end_x: Optional[float] = None
-    source: str = "mixed"
+    source: str = "divergence_free"
     laplacian: str = "projection"
     wall_unknowns: str = "wetted"
-    shifting: bool = True
+    shifting: bool = False
     divergence_form: str = "difference"
     free_surface: str = "hard"
     clamp_negative_pressure: bool = False

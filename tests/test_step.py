@@ -1,0 +1,134 @@
+"""The step and the time loop: still water, mass, no retrace on new Params, dtypes, failures."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jisph
+from conftest import fluid_mask, sqrt_gh
+
+RHO, G = 1000.0, 9.81
+
+
+def bed_pressure_error(scene, state):
+    """Relative error of the pressure at the bed surface y = 0 against ρ g H.
+
+    The bed surface lies midway between the wall line (y = −dr/2) and the first fluid row
+    (y ≈ +dr/2), so its pressure is the mean of the two rows' mean pressures (middle 60 %).
+    """
+    x, p, k = (np.asarray(a) for a in (state.position, state.pressure, state.kind))
+    dr, depth = scene.config.dr, 0.5
+    mid = (x[:, 0] > 0.2) & (x[:, 0] < 0.8)
+    wall = mid & (k == int(jisph.Kind.WALL)) & (np.abs(x[:, 1] + dr / 2) < 1e-9)
+    row1 = mid & (k == int(jisph.Kind.FLUID)) & (x[:, 1] < dr)
+    p_bed = 0.5 * (p[wall].mean() + p[row1].mean())
+    return abs(p_bed / (RHO * G * depth) - 1.0)
+
+
+def check_containment(state, length, dr):
+    x = np.asarray(state.position)[fluid_mask(state)]
+    assert x[:, 1].min() > 0.0, "a fluid particle is inside or below the bed"
+    assert x[:, 0].min() > 0.0 and x[:, 0].max() < length, "a fluid particle crossed a wall"
+
+
+@pytest.fixture(scope="module")
+def tank_run(tank):
+    sim = tank.simulation(chunk_steps=128)
+    state = sim.advance(0.1)
+    return tank, sim, state
+
+
+def test_still_tank_short(tank_run):
+    """0.1 s of still water (111 steps): hydrostatic bed pressure, nothing moves, no leaks."""
+    scene, sim, state = tank_run
+    assert bed_pressure_error(scene, state) < 0.02
+    speed = np.linalg.norm(np.asarray(state.velocity), axis=1)[fluid_mask(state)]
+    assert speed.max() < 1e-3 * sqrt_gh(0.5)
+    check_containment(state, 1.0, scene.config.dr)
+    assert sim.cg_failures == 0
+    assert max(sim.history["cg_residual"]) <= scene.config.cg_rtol * 1.0001
+
+
+def test_mass_is_exact(tank_run):
+    scene, _, state = tank_run
+    n0 = int(np.sum(fluid_mask(scene.state)))
+    assert int(np.sum(fluid_mask(state))) == n0  # kinds never change: mass = n m exactly
+    assert bool(np.all(np.asarray(state.active)))
+
+
+def test_new_params_do_not_retrace():
+    scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2)
+    sim = scene.simulation(chunk_steps=16)
+    sim.advance(0.01)
+    assert sim.trace_count == 1
+    for beta, mu in [(0.90, 1e-3), (0.97, 5e-3)]:
+        p = jisph.Params.create(beta=beta, mu=mu, u_ref=float(scene.params.u_ref))
+        sim.advance(float(sim.state.time) + 0.01, params=p)
+    assert sim.trace_count == 1
+
+
+def test_float32_runs_and_keeps_its_dtype():
+    scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2, dtype="float32",
+                                  cg_rtol=1e-5)
+    sim = scene.simulation(chunk_steps=32)
+    s = sim.advance(0.05)
+    for leaf in (s.position, s.velocity, s.pressure, s.density, s.time, s.dt):
+        assert leaf.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(s.position)))
+    # same run in float64: the front agrees to round-off level of the solver tolerance
+    s64 = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2).simulation(
+        chunk_steps=32).advance(0.05)
+    f32 = jisph._scenes.front_position(s, 0.01)
+    f64 = jisph._scenes.front_position(s64, 0.01)
+    assert abs(f32 - f64) < 0.5 * 0.01
+
+
+def test_blow_up_stops_with_last_good_state():
+    """A run pushed far past its stable time step stops loudly and keeps its last good state."""
+    params = jisph.Params.create(cfl=5.0, u_ref=1.0)
+    scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2, params=params)
+    sim = scene.simulation(chunk_steps=16)
+    with pytest.raises(jisph.SimulationError) as err:
+        sim.advance(0.5)
+    e = err.value
+    assert e.code & (jisph.Code.STEP_TOO_LARGE | jisph.Code.NONFINITE | jisph.Code.LEFT_DOMAIN)
+    assert f"step {e.step}" in str(e) and "t = " in str(e)
+    good = e.last_good
+    assert np.all(np.isfinite(np.asarray(good.position)))
+    assert int(good.step) == e.step
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    (dict(source="nope"), "SceneConfig.source = 'nope'; allowed: mixed, density_invariant"),
+    (dict(laplacian="x"), "SceneConfig.laplacian"),
+    (dict(dr=-0.01), "SceneConfig.dr must be > 0"),
+    (dict(cg_maxiter=0), "SceneConfig.cg_maxiter must be >= 1"),
+])
+def test_bad_config_names_the_problem(kwargs, needle):
+    base = dict(dr=0.01)
+    base.update(kwargs)
+    with pytest.raises(ValueError, match=needle.replace("(", r"\(").replace(")", r"\)")):
+        jisph.SceneConfig(**base)
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    (dict(beta=1.2), "Params.beta must lie in"),
+    (dict(mu=-1.0), "Params.mu must be >= 0"),
+    (dict(cfl=0.0), "Params.cfl must be > 0"),
+    (dict(rho0=float("nan")), "Params.rho0 must be finite"),
+    (dict(beta="high"), "Params.beta must be a number"),
+])
+def test_bad_params_name_the_problem(kwargs, needle):
+    with pytest.raises((ValueError, TypeError), match=needle):
+        jisph.Params.create(**kwargs)
+
+
+def test_time_step_rule(tank_run):
+    """Eq. (10): dt = cfl dr / max(v_max, u_ref) in still water, where u_ref dominates."""
+    scene, sim, _ = tank_run
+    dt = np.asarray(sim.history["dt"])
+    expected = float(scene.params.cfl) * scene.config.dr / float(scene.params.u_ref)
+    np.testing.assert_allclose(dt[1:-1], expected, rtol=1e-9)
+    assert math.isclose(sum(sim.history["dt"]), 0.1, rel_tol=1e-12)
