@@ -46,6 +46,10 @@ class SceneConfig:
       dtype: "float64" or "float32".
       viscosity: trace the viscous term (9); False skips stage 1 and the viscous part of 2.
       open_end_x: x beyond which fluid leaves the domain (free outfall), or None (closed).
+      park: ``(x0, y0, spacing, columns)`` of the parking lattice where fluid that left is put
+        (slot i at (x0 + (i mod columns)·spacing, y0 − (i div columns)·spacing)), one slot per
+        particle and farther apart than the list cutoff, so parked particles never interact and
+        never crowd a cell; required with `open_end_x`.
       source: PPE right-hand side. "density_invariant" is eq. (19) as printed,
         (ρ0 − ρ*)/(ρ0 Δt²); "divergence_free" (default) is ∇·u*/Δt (Cummins & Rudman 1999);
         "mixed" is ∇·u*/Δt + α (ρ0 − ρ*)/(ρ0 Δt²) with α = Params.source_relaxation (Asai et
@@ -53,17 +57,22 @@ class SceneConfig:
         the free surface into tension (their summation density is 0.997 ρ0, above β ρ0) and
         blows up within 0.5 s; "mixed" with the projection operator excites its near-null
         (particle-scale) modes and blows up in one step; "divergence_free" stays bounded.
-      laplacian: the PPE operator. "brookshaw" is eq. (8) as printed; "projection" (default) is
-        D(G P) with the gradient (6) and its adjoint divergence, so the projection is exact
-        (see `_pressure.ProjectionSystem`; eq. (8) leaves a still tank moving).
+      laplacian: the PPE operator. "brookshaw" (default) is eq. (8) as printed; "projection"
+        is D(G P) with the gradient (6) and its adjoint divergence, an exact discrete
+        projection (see `_pressure.ProjectionSystem`). Measured: the projection leaves a still
+        tank 100× quieter at first (0.3 % of g·dt against 48 % in the surface row) and gives a
+        better bed pressure, but costs 7× per mat-vec and 2× the CG iterations, and its wall
+        rows hold back thin fronts; (8) is the default for flood waves.
       divergence_form: "difference" (default; exact for uniform flow) or "paper" (eq. 7);
         used for the source with the "brookshaw" operator (the projection operator implies the
         difference form).
       free_surface: "hard" (eq. 11, default for forward runs) or "smooth" (differentiable
         indicator of width Params.surface_width, for calibration of β).
-      wall_unknowns: which wall particles carry a pressure unknown. "wetted" (default): those
-        with a fluid neighbour inside 2h, the others are P = 0; "density": the rule (11)
-        applied to walls as to fluid (a wall at the water line then flips between the two).
+      wall_unknowns: which wall particles carry a pressure unknown. "density" (default): rule
+        (11) as for fluid, ρ* ≥ β ρ0, and at least one fluid neighbour (a wall particle with no
+        fluid neighbour has an empty row); "wetted": every wall particle with a fluid neighbour
+        (steadier at a still water line, but its rows brake a thin surge tip to a halt:
+        measured in Martin & Moyce at a/dr = 20).
       shifting: Fickian particle shifting (Lind et al. 2012) after the correction, tangential
         only on free-surface particles, coefficient Params.shift_coefficient. Off by default:
         in the still tank it did not stop the growth of particle-scale swirls at the
@@ -81,9 +90,10 @@ class SceneConfig:
     dtype: str = "float64"
     viscosity: bool = True
     open_end_x: Optional[float] = None
+    park: Optional[tuple] = None
     source: str = "divergence_free"
-    laplacian: str = "projection"
-    wall_unknowns: str = "wetted"
+    laplacian: str = "brookshaw"
+    wall_unknowns: str = "density"
     shifting: bool = False
     divergence_form: str = "difference"
     free_surface: str = "hard"
@@ -111,6 +121,8 @@ class SceneConfig:
         for name in ("dr", "cg_rtol", "max_step_displacement", "skin"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"SceneConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.open_end_x is not None and self.park is None:
+            raise ValueError("SceneConfig.park is required when open_end_x is set")
         if int(self.cg_maxiter) < 1:
             raise ValueError(f"SceneConfig.cg_maxiter must be >= 1, got {self.cg_maxiter!r}")
 
@@ -168,7 +180,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         m = params.rho0 * dr * dr
         eta = params.eta_over_h * h
         gvec = jnp.stack([jnp.zeros_like(params.g), -params.g])
-        fluid = (state.kind == Kind.FLUID) & state.active
+        fluid = (state.kind == Kind.FLUID) & state.active  # inactive fluid never moves again
         solid = state.kind != Kind.FLUID
         x, u = state.position, state.velocity
 
@@ -198,9 +210,9 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             unknown = (state.kind != Kind.DUMMY) & state.active
             rho_lat = K.lattice_density(params.h_over_dr, params.rho0)
             s = surface_weight(rho_star, rho_lat, params, config.free_surface)
-            if config.wall_unknowns == "wetted":
-                wet = jnp.any(ops.gather(fluid, idx), axis=1)
-                s = jnp.where(solid, wet.astype(s.dtype), s)
+            # a wall particle with no fluid neighbour has an empty PPE row: always P = 0
+            wet = jnp.any(ops.gather(fluid, idx), axis=1).astype(s.dtype)
+            s = jnp.where(solid, wet if config.wall_unknowns == "wetted" else wet * s, s)
             s = jnp.where(unknown, s, 0.0)  # (11)
 
         with jax.named_scope("ppe"):
@@ -236,8 +248,11 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             with jax.named_scope("outflow"):
                 left = fluid & (x_new[:, 0] > config.open_end_x)
                 active = active & ~left
+                x0, y0, spacing, columns = config.park
+                i = jnp.arange(x.shape[0])
+                slot = jnp.stack([x0 + (i % columns) * spacing, y0 - (i // columns) * spacing], 1)
                 u_new = jnp.where(left[:, None], 0.0, u_new)
-                x_new = jnp.where(left[:, None], x, x_new)  # parked where it was last inside
+                x_new = jnp.where(left[:, None], slot.astype(x_new.dtype), x_new)
 
         with jax.named_scope("time_step"):
             live = fluid & active

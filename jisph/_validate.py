@@ -1,0 +1,61 @@
+"""Validation runs against measured data, shared by the tests and the validation report.
+
+Relative error of eq. (22): |X_computed − X_measured| / X_measured, per point, with mean and
+maximum over the measured range.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ._data import read_csv
+from ._scenes import column_collapse, front_position
+
+A_MARTIN_MOYCE = 2.25 * 0.0254  # the larger column of Martin & Moyce (1952), a = 2.25 in
+
+
+def relative_error(computed, measured):
+    """Eq. (22) per point (as a fraction, not %)."""
+    computed, measured = np.asarray(computed, float), np.asarray(measured, float)
+    return np.abs(computed - measured) / np.abs(measured)
+
+
+def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, chunk_steps=128,
+                 **config):
+    """Collapse of a column H = 2a on a dry flat bed against Martin & Moyce (1952).
+
+    Returns a dict with the computed front Z(T), the errors per series, and the run time.
+    """
+    data = read_csv("martin_moyce_1952_surge_front.csv", required=("series", "T", "Z"))
+    t_scale = math.sqrt(2 * 9.81 / a)
+    if T_end is None:
+        T_end = float(np.max(data["T"]))
+    dr = a / a_over_dr
+    scene = column_collapse(a=a, dr=dr, tank_length=tank_over_a * a, **config)
+    sim = scene.simulation(chunk_steps=chunk_steps)
+    T_out = np.arange(0.1, T_end + 1e-9, 0.1)
+    Z = []
+    t0 = time.perf_counter()
+    for T in T_out:
+        s = sim.advance(float(T) / t_scale)
+        Z.append(front_position(s, dr) / a)
+    wall = time.perf_counter() - t0
+    T_c, Z_c = np.concatenate([[0.0], T_out]), np.concatenate([[1.0], Z])
+    out = dict(a=a, dr=dr, a_over_dr=a_over_dr, n_particles=scene.state.n,
+               n_fluid=scene.geometry.n_fluid, steps=sim.steps, wall_s=wall,
+               cg_mean=float(np.mean(sim.history["cg_iterations"])), T=T_c, Z=Z_c, series={})
+    for name in np.unique(data["series"]):
+        m = (data["series"] == name) & (data["T"] <= T_end + 1e-9)
+        # the front cannot pass the tank's end wall: compare only while it is on the bed
+        zc = np.interp(data["T"][m], T_c, Z_c)
+        keep = data["Z"][m] < tank_over_a - 1.0
+        err = relative_error(zc[keep], data["Z"][m][keep])
+        out["series"][str(name)] = dict(T=data["T"][m][keep], Z=data["Z"][m][keep],
+                                        Z_computed=zc[keep], error=err,
+                                        mean=float(err.mean()), max=float(err.max()))
+    all_err = np.concatenate([v["error"] for v in out["series"].values()])
+    out["mean"], out["max"] = float(all_err.mean()), float(all_err.max())
+    return out
