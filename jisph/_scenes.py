@@ -74,12 +74,10 @@ def still_tank(length=1.0, depth=0.5, dr=0.02, wall_height=None, params=None,
                reference_density="lattice", **config_kw):
     """Water at rest, `depth` deep, in an open-top tank of the given length.
 
-    Hydrostatics is this scene's whole content, so it uses the exact-projection operator and
-    wetted wall unknowns unless told otherwise (both measured quieter in still water; see
-    `SceneConfig`).
+    Hydrostatics is this scene's whole content, so it uses the exact-projection operator unless
+    told otherwise (measured 100x quieter in still water at first; see `SceneConfig`).
     """
     config_kw.setdefault("laplacian", "projection")
-    config_kw.setdefault("wall_unknowns", "wetted")
     config = SceneConfig(dr=dr, **config_kw)
     params = _params(params, depth, config.jdtype)
     wall_height = depth * 1.2 if wall_height is None else wall_height

@@ -66,13 +66,18 @@ class SceneConfig:
       divergence_form: "difference" (default; exact for uniform flow) or "paper" (eq. 7);
         used for the source with the "brookshaw" operator (the projection operator implies the
         difference form).
-      free_surface: "hard" (eq. 11, default for forward runs) or "smooth" (differentiable
-        indicator of width Params.surface_width, for calibration of β).
-      wall_unknowns: which wall particles carry a pressure unknown. "density" (default): rule
-        (11) as for fluid, ρ* ≥ β ρ0, and at least one fluid neighbour (a wall particle with no
-        fluid neighbour has an empty row); "wetted": every wall particle with a fluid neighbour
-        (steadier at a still water line, but its rows brake a thin surge tip to a halt:
-        measured in Martin & Moyce at a/dr = 20).
+      free_surface: "smooth" (default; a C¹ ramp of width Params.surface_width = ε around the
+        threshold of eq. 11, exactly 1 in the bulk, differentiable in β) or "hard" (eq. 11 as
+        printed, the limit ε → 0). Measured: with the hard rule a particle flipping across
+        β ρ0 under the still part of the hump reservoir throws a few particles out at 11 m/s
+        (dr = 0.02, t = 0.13 s); with ε = 0.01 the same run is clean and CG needs 25 % fewer
+        iterations.
+      wall_unknowns: which wall particles carry a pressure unknown. "wetted" (default): every
+        wall particle with a fluid neighbour inside 2h; "density": rule (11) as for fluid
+        (ρ* ≥ β ρ0) and a fluid neighbour. Measured: with "density" the dry bed ahead of a
+        surge is P = 0 and lets the thin tip through the wall (hump, dr = 0.025, t = 0.1 s;
+        Martin & Moyce, a/dr = 20, T = 3.7); "wetted" holds it. With the projection operator
+        "wetted" wall rows brake a thin tip to a halt (Martin & Moyce, a/dr = 20, T > 4.6).
       shifting: Fickian particle shifting (Lind et al. 2012) after the correction, tangential
         only on free-surface particles, coefficient Params.shift_coefficient. Off by default:
         in the still tank it did not stop the growth of particle-scale swirls at the
@@ -93,10 +98,10 @@ class SceneConfig:
     park: Optional[tuple] = None
     source: str = "divergence_free"
     laplacian: str = "brookshaw"
-    wall_unknowns: str = "density"
+    wall_unknowns: str = "wetted"
     shifting: bool = False
     divergence_form: str = "difference"
-    free_surface: str = "hard"
+    free_surface: str = "smooth"
     clamp_negative_pressure: bool = False
     cg_rtol: float = 1e-6
     cg_maxiter: int = 1000
