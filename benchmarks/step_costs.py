@@ -1,0 +1,190 @@
+"""Per-step cost breakdown of the ISPH step (issue 2 benchmark).
+
+For dam breaks of about 5k, 20k and 80k particles in float32 and float64: time of each stage
+(neighbour maintenance, density + viscosity, pruning + ρ*, PPE assembly, one CG mat-vec, the
+whole CG, correction), CG iterations, particle-steps per second of a scanned chunk, the mat-vec
+against a scipy CSR mat-vec of the same unreduced Laplacian measured in the same run, and the
+compile time of a 16-step chunk.
+
+    python -m benchmarks.step_costs [--sizes 5000 20000 80000] [--dtypes float64 float32]
+
+Writes benchmarks/results/step_costs.json and step_costs.png. Absolute times on a shared
+2-core machine are noisy; compare ratios from one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jisph
+from jisph import _neighbors as nb
+from jisph import _operators as ops
+from jisph import _kernels as K
+from jisph._pressure import PPESystem, make_cg_solve
+
+OUT = pathlib.Path(__file__).resolve().parent / "results"
+
+
+def timeit(fn, *args, reps=5):
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def scene_for(n_particles, dtype):
+    # a column 1 x 2 (a = 1 m) in a 4 m tank; fluid is ~70 % of the particles at these sizes
+    n_fluid = 0.75 * n_particles
+    dr = math.sqrt(2.0 / n_fluid)
+    return jisph.column_collapse(a=1.0, dr=dr, tank_length=4.0, dtype=dtype), dr
+
+
+def measure(n_target, dtype):
+    scene, dr = scene_for(n_target, dtype)
+    sim = scene.simulation(chunk_steps=16)
+    t0 = time.perf_counter()
+    sim.advance(float(sim.state.dt) * 16 * 0.999)  # first chunk: compile + run
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    n_before = sim.steps
+    sim.advance(float(sim.state.time) + 0.02)  # mid-collapse, several chunks
+    run_s = time.perf_counter() - t0
+    steps = sim.steps - n_before
+    st, params, cfg = sim.state, sim.params, scene.config
+    n = st.n
+    h = float(params.h_over_dr) * dr
+    m = float(params.rho0) * dr * dr
+    eta = 0.1 * h
+    spec = scene.spec
+
+    upd = jax.jit(lambda nl, x: nb.update(spec, nl, x))
+    rebuild = timeit(upd, sim.nbrs, st.position + 10 * dr)  # moved past the skin: rebuild
+    check = timeit(upd, sim.nbrs, st.position)  # the usual step: displacement check only
+
+    def density_visc(idx, x, u):
+        p0 = ops.pairs(idx, x, h)
+        rho = ops.summation_density(p0, m, h)
+        return ops.viscous_acceleration(p0, m, u, rho, params.mu, eta)
+
+    dens = timeit(jax.jit(density_visc), sim.nbrs.idx, st.position, st.velocity)
+
+    def prune_rho(idx, x, act):
+        i2, _ = nb.prune(idx, x, act, 2 * h, sim.pair_capacity)
+        p = ops.pairs(i2, x, h)
+        return i2, ops.summation_density(p, m, h)
+
+    prune = timeit(jax.jit(prune_rho), sim.nbrs.idx, st.position, st.active)
+    idx2, rho = jax.jit(prune_rho)(sim.nbrs.idx, st.position, st.active)
+
+    def assemble(i2, x, rho_):
+        p = ops.pairs(i2, x, h)
+        return ops.laplacian_weights(p, m, rho_, eta)
+
+    asm = timeit(jax.jit(assemble), idx2, st.position, rho)
+    a = jax.jit(assemble)(idx2, st.position, rho)
+    s = (rho >= 0.94 * float(K.lattice_density(params.h_over_dr, params.rho0))).astype(a.dtype)
+    system = PPESystem(idx2, a, s, st.mirror)
+    x = jnp.ones(n, a.dtype)
+    mv = timeit(jax.jit(lambda sy, v: sy.matvec(v)), system, x, reps=20)
+    b = s * jnp.asarray(np.random.default_rng(0).normal(size=n), a.dtype)
+    solve = jax.jit(make_cg_solve(cfg.cg_rtol, cfg.cg_maxiter))
+    cg = timeit(solve, system, b, st.pressure)
+    _, info = solve(system, b, st.pressure)
+
+    def correct(i2, x, pr, rho_):
+        p = ops.pairs(i2, x, h)
+        return ops.pressure_gradient(p, m, pr, rho_)
+
+    corr = timeit(jax.jit(correct), idx2, st.position, st.pressure, rho)
+
+    # the same (unreduced) Laplacian as a scipy CSR matrix, mat-vec timed in the same run
+    import scipy.sparse as sp
+
+    idx_np, a_np = np.asarray(idx2), np.asarray(a, dtype=np.float64)
+    rows = np.repeat(np.arange(n), idx_np.shape[1])
+    keep = idx_np.ravel() < n
+    lap = sp.csr_matrix((-a_np.ravel()[keep], (rows[keep], idx_np.ravel()[keep])), shape=(n, n))
+    lap = lap + sp.diags(a_np.sum(axis=1))
+    lap = lap.astype(np.dtype(cfg.dtype))
+    xv = np.ones(n, dtype=lap.dtype)
+    t0 = time.perf_counter()
+    for _ in range(50):
+        lap @ xv
+    csr = (time.perf_counter() - t0) / 50
+    lap_only = timeit(jax.jit(lambda aa, ii, v: jnp.sum(aa, 1) * v - jnp.sum(
+        aa * ops.gather(v, ii), 1)), a, idx2, x, reps=20)
+
+    rebuild_rate = float(np.mean(np.abs(np.diff(np.asarray(sim.history["dt"]))) >= 0))  # noqa
+    hist = sim.history
+    cg_its = float(np.mean(hist["cg_iterations"][-steps:])) if steps else float("nan")
+    stages = dict(neighbour_check=check, neighbour_rebuild=rebuild, density_viscosity=dens,
+                  prune_density_star=prune, ppe_assembly=asm, cg_matvec=mv, cg_solve=cg,
+                  correction=corr)
+    step_s = run_s / max(steps, 1)
+    return dict(n_particles=n, n_fluid=scene.geometry.n_fluid, dr=dr, dtype=dtype,
+                neighbour_slots=int(sim.nbrs.idx.shape[1]), pair_slots=int(sim.pair_capacity),
+                compile_chunk16_s=compile_s, steps_timed=steps, step_s=step_s,
+                particle_steps_per_s=n * steps / run_s, cg_iterations_mean=cg_its,
+                cg_iterations_random_rhs=int(info.iterations), stages_s=stages,
+                csr_matvec_s=csr, laplacian_matvec_s=lap_only,
+                matvec_over_csr=lap_only / csr, reduced_matvec_over_csr=mv / csr,
+                reallocations=len(sim.reallocations))
+
+
+def plot(results, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    labels = [f"{r['n_particles'] // 1000}k {r['dtype'][-2:]}" for r in results]
+    names = ["neighbour_check", "density_viscosity", "prune_density_star", "ppe_assembly",
+             "correction"]
+    bottom = np.zeros(len(results))
+    for nm in names:
+        v = np.array([r["stages_s"][nm] for r in results]) * 1e3
+        ax.bar(labels, v, bottom=bottom, label=nm)
+        bottom += v
+    cg = np.array([r["cg_iterations_mean"] * r["stages_s"]["cg_matvec"] for r in results]) * 1e3
+    ax.bar(labels, cg, bottom=bottom, label="CG (mean its x mat-vec)")
+    ax.set_ylabel("ms per step")
+    ax.set_yscale("log")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 80000])
+    ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
+    args = ap.parse_args()
+    OUT.mkdir(exist_ok=True)
+    results = []
+    for n in args.sizes:
+        for dt in args.dtypes:
+            r = measure(n, dt)
+            print(json.dumps({k: v for k, v in r.items() if k != "stages_s"}), flush=True)
+            results.append(r)
+    meta = dict(machine=platform.platform(), processor=platform.processor(),
+                cpus=__import__("os").cpu_count(), jax=jax.__version__,
+                date=time.strftime("%Y-%m-%d %H:%M"))
+    (OUT / "step_costs.json").write_text(json.dumps(dict(meta=meta, results=results), indent=2))
+    plot(results, OUT / "step_costs.png")
+
+
+if __name__ == "__main__":
+    main()
