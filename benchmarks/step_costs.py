@@ -59,7 +59,7 @@ def measure(n_target, dtype):
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     n_before = sim.steps
-    sim.advance(float(sim.state.time) + 0.02)  # mid-collapse, several chunks
+    sim.advance(float(sim.state.time) + 48 * float(sim.state.dt) * 0.999)  # ~3 chunks
     run_s = time.perf_counter() - t0
     steps = sim.steps - n_before
     st, params, cfg = sim.state, sim.params, scene.config
@@ -126,7 +126,6 @@ def measure(n_target, dtype):
     lap_only = timeit(jax.jit(lambda aa, ii, v: jnp.sum(aa, 1) * v - jnp.sum(
         aa * ops.gather(v, ii), 1)), a, idx2, x, reps=20)
 
-    rebuild_rate = float(np.mean(np.abs(np.diff(np.asarray(sim.history["dt"]))) >= 0))  # noqa
     hist = sim.history
     cg_its = float(np.mean(hist["cg_iterations"][-steps:])) if steps else float("nan")
     stages = dict(neighbour_check=check, neighbour_rebuild=rebuild, density_viscosity=dens,

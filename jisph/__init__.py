@@ -17,14 +17,14 @@ from ._neighbors import NeighborSpec  # noqa: E402
 from ._pressure import PPESystem, SolveInfo, dense_solve, make_cg_solve  # noqa: E402
 from ._results import Code, SimulationError, describe  # noqa: E402
 from ._scenes import Scene, column_collapse, still_tank  # noqa: E402
-from ._simulate import CapacityWarning, ConvergenceWarning, Simulation  # noqa: E402
+from ._simulate import CapacityWarning, ConvergenceWarning, LostWarning, Simulation  # noqa: E402,E501
 from ._state import Kind, Params, ParticleState  # noqa: E402
 from ._step import SceneConfig, StepInfo, initial_state, make_step  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "CapacityWarning", "Code", "ConvergenceWarning", "Geometry", "Kind", "NeighborSpec",
+    "CapacityWarning", "Code", "ConvergenceWarning", "LostWarning", "Geometry", "Kind", "NeighborSpec",
     "PPESystem", "Params", "ParticleState", "Scene", "SceneConfig", "Simulation",
     "SimulationError", "SolveInfo", "StepInfo", "column_collapse", "dense_solve", "describe",
     "initial_state", "make_cg_solve", "make_step", "still_tank",

@@ -80,7 +80,8 @@ def run_ozmen(args, out: pathlib.Path):
         except jisph.SimulationError as e:
             _fail(str(e), 3)
         gauges.append(S.level(s, x_st, dr) / h0)
-        outflow.append((n_fluid - int(np.sum(np.asarray(s.active)[:n_fluid]))) * dr * dr)
+        gone = n_fluid - int(np.sum(np.asarray(s.active)[:n_fluid]))
+        outflow.append((gone - sim.lost) * dr * dr)  # lost particles are not outflow
         for tr in t_ritter:
             if abs(t - tr) < 1e-9:
                 m = (ritter["t_s"] == tr) & (ritter["h_m"] > 2 * dr) & (ritter["x_m"] < 1.4)
@@ -117,6 +118,7 @@ def run_ozmen(args, out: pathlib.Path):
                    cg_mean=float(np.mean(sim.history["cg_iterations"])),
                    cg_max=int(np.max(sim.history["cg_iterations"])),
                    cg_failures=sim.cg_failures, reallocations=sim.reallocations,
+                   lost_particles=sim.lost,
                    outflow_m2=outflow[-1], ritter=comparison,
                    note="no measured Ozmen-Cagatay series is in the shared data; the level "
                         "before the hump is compared with Ritter's dry-bed solution")

@@ -19,6 +19,7 @@ class Code(enum.IntFlag):
     CG_NOT_CONVERGED = 1 << 4  # the pressure solve hit its iteration limit (reported)
     STEP_TOO_LARGE = 1 << 5  # a particle moved further in one step than the list allows (fatal)
     LEFT_DOMAIN = 1 << 6  # a fluid particle left the neighbour-search box (fatal)
+    LOST_PARTICLES = 1 << 7  # fluid left the box and was removed and counted (reported)
 
 
 RECOVERABLE = Code.NEIGHBOR_OVERFLOW | Code.CELL_OVERFLOW | Code.PAIR_OVERFLOW
@@ -39,6 +40,9 @@ MESSAGES = {
     "neighbour list may miss pairs; lower `cfl`",
     Code.LEFT_DOMAIN: "a fluid particle left the domain box through a wall; the walls leak: "
     "lower `cfl` or refine dr",
+    Code.LOST_PARTICLES: "fluid particles left the domain box (through a wall or over its top) "
+    "and were removed from the active set; they are counted in `lost` and their mass in "
+    "the mass balance (set `lost_particles='stop'` to stop instead)",
 }
 
 

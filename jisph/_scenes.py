@@ -33,7 +33,9 @@ class Scene:
 
 
 def list_cutoff(params: Params, config: SceneConfig) -> float:
-    return K.SUPPORT * float(params.h_over_dr) * config.dr + 2.0 * config.max_step_displacement * config.dr
+    """Neighbour-list cutoff: the kernel support plus twice the largest step displacement."""
+    dr = config.dr
+    return K.SUPPORT * float(params.h_over_dr) * dr + 2.0 * config.max_step_displacement * dr
 
 
 def park_lattice(geometry: geo.Geometry, params: Params, config: SceneConfig):

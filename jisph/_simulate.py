@@ -41,6 +41,10 @@ class ConvergenceWarning(UserWarning):
     """A pressure solve stopped at its iteration limit."""
 
 
+class LostWarning(UserWarning):
+    """Fluid particles left the domain box and were removed (and counted)."""
+
+
 def make_chunk(step, n_steps: int, remat: bool = False):
     """Scan `step` over at most `n_steps` steps towards ``t_target``.
 
@@ -53,14 +57,15 @@ def make_chunk(step, n_steps: int, remat: bool = False):
         dtype = state.time.dtype
         tiny = 16 * jnp.finfo(dtype).eps * jnp.maximum(1.0, jnp.abs(t_target))
         zero = StepInfo(jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
-                        jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.asarray(False))
+                        jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
+                        jnp.asarray(False))
 
         def run(carry):
             (new, nl, code), info = step(carry, params, t_target)
             bad = (code & STOP) != 0
             kept = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), carry[0], new)
             info = StepInfo(info.dt, info.cg_iterations, info.cg_residual, info.v_max,
-                            info.n_surface, ~bad)
+                            info.n_surface, info.lost, ~bad)
             return (kept, nl, code), info
 
         def body(carry, _):
@@ -124,7 +129,7 @@ class Simulation:
         self.reallocations: list = []
         self.cg_failures = 0
         self.history: dict = {k: [] for k in ("time", "dt", "cg_iterations", "cg_residual",
-                                               "v_max", "n_surface")}
+                                               "v_max", "n_surface", "lost")}
         self.wall_time = 0.0
         self._compiled: dict = {}
 
@@ -199,8 +204,13 @@ class Simulation:
                 raise SimulationError(code & int(FATAL), int(new.step), float(new.time), new)
             if code & Code.CG_NOT_CONVERGED:
                 self.cg_failures += 1
-                warnings.warn(f"before t = {float(new.time):.5g} s: {describe(Code.CG_NOT_CONVERGED)}",
-                              ConvergenceWarning, stacklevel=2)
+                warnings.warn(f"before t = {float(new.time):.5g} s: "
+                              f"{describe(Code.CG_NOT_CONVERGED)}", ConvergenceWarning,
+                              stacklevel=2)
+            if code & Code.LOST_PARTICLES and not code & int(RECOVERABLE):
+                warnings.warn(f"before t = {float(new.time):.5g} s: {self.lost} fluid particles "
+                              f"lost so far; {describe(Code.LOST_PARTICLES)}", LostWarning,
+                              stacklevel=2)
             state = new
             if code & int(RECOVERABLE):
                 grows += 1
@@ -223,8 +233,13 @@ class Simulation:
         # times at the end of each taken step
         self.history["time"].extend((t_end + np.cumsum(dt)).tolist())
         self.history["dt"].extend(dt.tolist())
-        for k in ("cg_iterations", "cg_residual", "v_max", "n_surface"):
+        for k in ("cg_iterations", "cg_residual", "v_max", "n_surface", "lost"):
             self.history[k].extend(np.asarray(getattr(infos, k))[taken].tolist())
+
+    @property
+    def lost(self) -> int:
+        """Fluid particles removed because they left the search box (wall leaks, splashes)."""
+        return int(sum(self.history["lost"]))
 
     @property
     def steps(self) -> int:

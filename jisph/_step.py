@@ -82,6 +82,14 @@ class SceneConfig:
         only on free-surface particles, coefficient Params.shift_coefficient. Off by default:
         in the still tank it did not stop the growth of particle-scale swirls at the
         free-surface/wall corners (A = 0.01 and 0.1 measured).
+      wall_guard: after the correction, a fluid particle closer than dr/2 to a wall particle
+        loses the velocity component that approaches it (not in the paper; a safeguard for fast
+        impacts: without it a plunging jet at the lee toe of the hump went through the three
+        wall layers at t = 4.3 s, dr = 0.02).
+      lost_particles: a fluid particle that leaves the search box (a wall leak or a splash over
+        it) is "remove"d (parked, counted per step in StepInfo.lost, warned about) or makes the
+        run "stop" (LEFT_DOMAIN). None (default): "remove" where the scene has a parking
+        lattice (open ends), else "stop".
       clamp_negative_pressure: set P < 0 to 0 after the solve (a common ISPH stabiliser).
       cg_rtol: relative residual at which CG stops.
       cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
@@ -100,6 +108,8 @@ class SceneConfig:
     laplacian: str = "brookshaw"
     wall_unknowns: str = "wetted"
     shifting: bool = False
+    wall_guard: bool = True
+    lost_particles: Optional[str] = None
     divergence_form: str = "difference"
     free_surface: str = "smooth"
     clamp_negative_pressure: bool = False
@@ -118,6 +128,11 @@ class SceneConfig:
         need("divergence_form", self.divergence_form, DIVERGENCE_FORMS)
         need("laplacian", self.laplacian, LAPLACIANS)
         need("wall_unknowns", self.wall_unknowns, ("density", "wetted"))
+        if self.lost_particles is not None:
+            need("lost_particles", self.lost_particles, ("remove", "stop"))
+            if self.lost_particles == "remove" and self.park is None:
+                raise ValueError("SceneConfig.lost_particles = 'remove' needs a parking "
+                                 "lattice (SceneConfig.park)")
         if self.laplacian == "projection" and self.divergence_form != "difference":
             raise ValueError("SceneConfig.divergence_form must be 'difference' with "
                              "laplacian='projection' (its adjoint pair)")
@@ -145,12 +160,13 @@ class StepInfo:
     cg_residual: jax.Array
     v_max: jax.Array
     n_surface: jax.Array
+    lost: jax.Array  # fluid particles removed this step because they left the box
     taken: jax.Array  # False for the no-op steps after the chunk reached its target time
 
 
 jax.tree_util.register_dataclass(
-    StepInfo, data_fields=["dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "taken"],
-    meta_fields=[])
+    StepInfo, data_fields=["dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "lost",
+                           "taken"], meta_fields=[])
 
 
 def surface_weight(rho_star, rho_ref, params: Params, rule: str):
@@ -233,6 +249,8 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         with jax.named_scope("correct"):
             grad_p = ops.pressure_gradient(pr, m, pressure, rho_op)  # (6)
             u_new = jnp.where(fluid[:, None], u_star - grad_p * dt, 0.0)  # (18), (20)
+            if config.wall_guard:
+                u_new = _wall_guard(pr, u_new, state.kind, fluid, 0.5 * dr)
             x_new = jnp.where(fluid[:, None], x + 0.5 * (u_new + u) * dt, x)  # (21)
 
         if config.shifting:
@@ -249,9 +267,14 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
                 x_new = jnp.where(fluid[:, None], x_new + shift, x_new)
 
         active = state.active
+        lo = jnp.asarray(spec.origin, x_new.dtype)
+        hi = lo + jnp.asarray(spec.box, x_new.dtype)
+        outside = fluid & jnp.any((x_new < lo) | (x_new >= hi), axis=1)
+        lost_rule = config.lost_particles or ("remove" if config.park is not None else "stop")
+        lost = outside if lost_rule == "remove" else jnp.zeros_like(outside)
         if config.open_end_x is not None:
             with jax.named_scope("outflow"):
-                left = fluid & (x_new[:, 0] > config.open_end_x)
+                left = (fluid & (x_new[:, 0] > config.open_end_x)) | lost
                 active = active & ~left
                 x0, y0, spacing, columns = config.park
                 i = jnp.arange(x.shape[0])
@@ -276,10 +299,9 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(u_new))
                       & jnp.all(jnp.isfinite(pressure)))
             code = code | jnp.where(finite, 0, int(Code.NONFINITE))
-            lo = jnp.asarray(spec.origin, x_new.dtype)
-            hi = lo + jnp.asarray(spec.box, x_new.dtype)
-            out = jnp.any(live & jnp.any((x_new < lo) | (x_new >= hi), axis=1))
-            code = code | jnp.where(out, int(Code.LEFT_DOMAIN), 0)
+            if lost_rule == "stop":
+                code = code | jnp.where(jnp.any(outside), int(Code.LEFT_DOMAIN), 0)
+            code = code | jnp.where(jnp.any(lost), int(Code.LOST_PARTICLES), 0)
 
         new = state.replace(
             position=x_new, velocity=u_new, pressure=pressure, density=rho_star,
@@ -287,12 +309,24 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             step=state.step + 1,
         )
         info_out = StepInfo(dt, info.iterations, info.residual, v_max,
-                            jnp.sum((s < 0.5) & fluid).astype(jnp.int32), jnp.asarray(True))
+                            jnp.sum((s < 0.5) & fluid).astype(jnp.int32),
+                            jnp.sum(lost).astype(jnp.int32), jnp.asarray(True))
         return (new, nbrs, code), info_out
 
     return step
 
 
+
+
+def _wall_guard(pr, u, kind, fluid, d_min):
+    """Remove the velocity with which a fluid particle approaches a wall particle nearer than
+    d_min (pairs at the predicted positions)."""
+    wall_j = ops.gather(kind, pr.idx) == Kind.WALL
+    close = wall_j & (pr.r2 < d_min * d_min) & (pr.mask > 0) & fluid[:, None]
+    e = pr.rij / jnp.sqrt(jnp.where(close, pr.r2, 1.0))[..., None]
+    vn = jnp.sum(u[:, None, :] * e, axis=-1)
+    push = jnp.where(close & (vn < 0), -vn, 0.0)
+    return u + jnp.sum(push[..., None] * e, axis=1)
 
 def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, dt, m, eta):
     """The PPE (17)-(19) at the predicted positions: ``(system, b, x0, scale)``.

@@ -39,7 +39,6 @@ def test_pairs_equal_brute_force(layout, small_tank):
     nbrs = nb.allocate(spec, jnp.asarray(x))
     include = np.ones(len(x), bool)
     include[::7] = False  # inactive particles drop out of the pruned table
-    cap = nb.NeighborSpec  # noqa: F841
     idx, over = nb.prune(nbrs.idx, jnp.asarray(x), jnp.asarray(include), 2 * h, 64)
     assert not bool(over)
     assert table_pairs(np.asarray(idx)) == brute_pairs(x, 2 * h, include)
