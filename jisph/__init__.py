@@ -24,7 +24,8 @@ from ._step import SceneConfig, StepInfo, initial_state, make_step  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "CapacityWarning", "Code", "ConvergenceWarning", "LostWarning", "Geometry", "Kind", "NeighborSpec",
+    "CapacityWarning", "Code", "ConvergenceWarning", "LostWarning", "Geometry", "Kind",
+    "NeighborSpec",
     "PPESystem", "Params", "ParticleState", "Scene", "SceneConfig", "Simulation",
     "SimulationError", "SolveInfo", "StepInfo", "column_collapse", "dense_solve", "describe",
     "initial_state", "make_cg_solve", "make_step", "still_tank",

@@ -72,13 +72,16 @@ def run_ozmen(args, out: pathlib.Path):
     times = np.unique(np.concatenate([times, t_prof, t_ritter]))
     n_fluid = scene.geometry.n_fluid
     gauges, profiles, snaps, outflow = [], {}, {}, []
+    failure = None
     t0 = time.perf_counter()
     last_print = 0.0
     for t in times:
         try:
             s = sim.advance(float(t))
         except jisph.SimulationError as e:
-            _fail(str(e), 3)
+            failure = str(e)
+            times = times[:len(gauges)]
+            break
         gauges.append(S.level(s, x_st, dr) / h0)
         gone = n_fluid - int(np.sum(np.asarray(s.active)[:n_fluid]))
         outflow.append((gone - sim.lost) * dr * dr)  # lost particles are not outflow
@@ -119,7 +122,8 @@ def run_ozmen(args, out: pathlib.Path):
                    cg_max=int(np.max(sim.history["cg_iterations"])),
                    cg_failures=sim.cg_failures, reallocations=sim.reallocations,
                    lost_particles=sim.lost,
-                   outflow_m2=outflow[-1], ritter=comparison,
+                   outflow_m2=outflow[-1] if outflow else 0.0, ritter=comparison,
+                   stopped=failure, t_reached=float(times[-1]) if len(times) else 0.0,
                    note="no measured Ozmen-Cagatay series is in the shared data; the level "
                         "before the hump is compared with Ritter's dry-bed solution")
     tmp = out / "run.json.tmp"
@@ -127,6 +131,9 @@ def run_ozmen(args, out: pathlib.Path):
     os.replace(tmp, out / "run.json")
     print(json.dumps({k: summary[k] for k in ("steps", "wall_s", "cg_mean", "ritter")},
                      default=float))
+    if failure:
+        _fail(f"{failure}; outputs up to t = {times[-1] if len(times) else 0:.2f} s are in "
+              f"{out}", 3)
 
 
 def compare_ritter(ritter_levels, out, prov):

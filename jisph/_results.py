@@ -20,10 +20,11 @@ class Code(enum.IntFlag):
     STEP_TOO_LARGE = 1 << 5  # a particle moved further in one step than the list allows (fatal)
     LEFT_DOMAIN = 1 << 6  # a fluid particle left the neighbour-search box (fatal)
     LOST_PARTICLES = 1 << 7  # fluid left the box and was removed and counted (reported)
+    BLOW_UP = 1 << 8  # a fluid particle moves faster than blow_up_speed (fatal)
 
 
 RECOVERABLE = Code.NEIGHBOR_OVERFLOW | Code.CELL_OVERFLOW | Code.PAIR_OVERFLOW
-FATAL = Code.NONFINITE | Code.STEP_TOO_LARGE | Code.LEFT_DOMAIN
+FATAL = Code.NONFINITE | Code.STEP_TOO_LARGE | Code.LEFT_DOMAIN | Code.BLOW_UP
 
 MESSAGES = {
     Code.NEIGHBOR_OVERFLOW: "the neighbour list overflowed its capacity; it is grown and the "
@@ -40,6 +41,8 @@ MESSAGES = {
     "neighbour list may miss pairs; lower `cfl`",
     Code.LEFT_DOMAIN: "a fluid particle left the domain box through a wall; the walls leak: "
     "lower `cfl` or refine dr",
+    Code.BLOW_UP: "a fluid particle moves faster than `blow_up_speed` × u_ref: the run is "
+    "unstable (the time step would collapse); lower `cfl`, refine dr or change the PPE options",
     Code.LOST_PARTICLES: "fluid particles left the domain box (through a wall or over its top) "
     "and were removed from the active set; they are counted in `lost` and their mass in "
     "the mass balance (set `lost_particles='stop'` to stop instead)",

@@ -90,6 +90,8 @@ class SceneConfig:
         it) is "remove"d (parked, counted per step in StepInfo.lost, warned about) or makes the
         run "stop" (LEFT_DOMAIN). None (default): "remove" where the scene has a parking
         lattice (open ends), else "stop".
+      blow_up_speed: a fluid speed above this multiple of Params.u_ref (≈ sqrt(g H)) stops
+        the run (BLOW_UP) instead of letting the time step collapse towards zero.
       clamp_negative_pressure: set P < 0 to 0 after the solve (a common ISPH stabiliser).
       cg_rtol: relative residual at which CG stops.
       cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
@@ -110,6 +112,7 @@ class SceneConfig:
     shifting: bool = False
     wall_guard: bool = True
     lost_particles: Optional[str] = None
+    blow_up_speed: float = 20.0
     divergence_form: str = "difference"
     free_surface: str = "smooth"
     clamp_negative_pressure: bool = False
@@ -299,6 +302,8 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(u_new))
                       & jnp.all(jnp.isfinite(pressure)))
             code = code | jnp.where(finite, 0, int(Code.NONFINITE))
+            code = code | jnp.where(v_max > config.blow_up_speed * params.u_ref,
+                                    int(Code.BLOW_UP), 0)
             if lost_rule == "stop":
                 code = code | jnp.where(jnp.any(outside), int(Code.LEFT_DOMAIN), 0)
             code = code | jnp.where(jnp.any(lost), int(Code.LOST_PARTICLES), 0)

@@ -93,7 +93,8 @@ def test_blow_up_stops_with_last_good_state():
     with pytest.raises(jisph.SimulationError) as err:
         sim.advance(0.5)
     e = err.value
-    assert e.code & (jisph.Code.STEP_TOO_LARGE | jisph.Code.NONFINITE | jisph.Code.LEFT_DOMAIN)
+    assert e.code & (jisph.Code.STEP_TOO_LARGE | jisph.Code.NONFINITE | jisph.Code.LEFT_DOMAIN
+                      | jisph.Code.BLOW_UP)
     assert f"step {e.step}" in str(e) and "t = " in str(e)
     good = e.last_good
     assert np.all(np.isfinite(np.asarray(good.position)))
