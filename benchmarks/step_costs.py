@@ -101,7 +101,6 @@ def measure(n_target, dtype):
     b = s * jnp.asarray(np.random.default_rng(0).normal(size=n), a.dtype)
     solve = jax.jit(make_cg_solve(cfg.cg_rtol, cfg.cg_maxiter))
     cg = timeit(solve, system, b, st.pressure)
-    _, info = solve(system, b, st.pressure)
 
     def correct(i2, x, pr, rho_):
         p = ops.pairs(i2, x, h)
@@ -136,7 +135,7 @@ def measure(n_target, dtype):
                 neighbour_slots=int(sim.nbrs.idx.shape[1]), pair_slots=int(sim.pair_capacity),
                 compile_chunk16_s=compile_s, steps_timed=steps, step_s=step_s,
                 particle_steps_per_s=n * steps / run_s, cg_iterations_mean=cg_its,
-                cg_iterations_random_rhs=int(info.iterations), stages_s=stages,
+                stages_s=stages,
                 csr_matvec_s=csr, laplacian_matvec_s=lap_only,
                 matvec_over_csr=lap_only / csr, reduced_matvec_over_csr=mv / csr,
                 reallocations=len(sim.reallocations))
