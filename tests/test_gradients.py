@@ -1,0 +1,37 @@
+"""Reverse-mode gradients through 50 scanned steps (smooth surface rule, CG by implicit
+differentiation via custom_linear_solve) against central finite differences in float64."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+import jisph
+from jisph._simulate import make_chunk
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2)
+    sim = scene.simulation(chunk_steps=8)
+    sim.advance(0.02)  # a moving free surface first
+    st0, nb0, p0 = sim.state, sim.nbrs, sim.params
+    chunk = make_chunk(jisph.make_step(scene.config, scene.spec, sim.pair_capacity), 50)
+
+    def loss(beta, mu):
+        st, _, code, _ = chunk(st0, nb0, p0.replace(beta=beta, mu=mu), jnp.asarray(1.0))
+        fl = st.kind == int(jisph.Kind.FLUID)
+        return jnp.sum(jnp.where(fl, st.position[:, 0] ** 2 + st.position[:, 1], 0.0)), code
+
+    return loss, p0
+
+
+def test_gradients_match_central_differences(rollout):
+    loss, p0 = rollout
+    value = jax.jit(lambda b, m: loss(b, m)[0])
+    assert int(jax.jit(lambda b, m: loss(b, m)[1])(p0.beta, p0.mu)) == 0  # a clean rollout
+    g_beta, g_mu = jax.jit(jax.grad(lambda b, m: loss(b, m)[0], argnums=(0, 1)))(p0.beta, p0.mu)
+    fd_beta = (value(p0.beta + 1e-5, p0.mu) - value(p0.beta - 1e-5, p0.mu)) / 2e-5
+    fd_mu = (value(p0.beta, p0.mu + 1e-6) - value(p0.beta, p0.mu - 1e-6)) / 2e-6
+    assert abs(float(g_beta)) > 1e-4  # the smooth indicator makes β matter
+    assert float(g_beta) == pytest.approx(float(fd_beta), rel=1e-3)
+    assert float(g_mu) == pytest.approx(float(fd_mu), rel=1e-3)
