@@ -36,11 +36,3 @@ def read_csv(path, required=()):
             out[name] = np.array(col)
     return out
 
-
-def provenance(path) -> str:
-    """The '#' header lines of a data file, joined."""
-    path = pathlib.Path(path)
-    if not path.exists():
-        path = DATA_DIR / path
-    with open(path) as fh:
-        return "".join(line[1:].strip() + "\n" for line in fh if line.startswith("#"))

@@ -25,6 +25,7 @@ class Scene:
     geometry: geo.Geometry
     params: Params
     state: object
+    info: dict = dataclasses.field(default_factory=dict)  # case name and named geometry
 
     def simulation(self, **kwargs):
         from ._simulate import Simulation
@@ -145,9 +146,8 @@ def ozmen_cagatay_2014(dr=0.02, params=None, geometry=None, **config_kw):
     park = park_lattice(geom, params, probe)
     config = SceneConfig(dr=dr, open_end_x=g["downstream"], park=park, **config_kw)
     spec = neighbor_spec(geom, params, config, headroom=0.5 * g["h0"])
-    scene = Scene(config, spec, geom, params, initial_state(geom, params, config))
-    scene.info = dict(case="ozmen_cagatay_2014", geometry=g)
-    return scene
+    return Scene(config, spec, geom, params, initial_state(geom, params, config),
+                 info=dict(case="ozmen_cagatay_2014", geometry=g))
 
 
 def level(state, x_stations, dr, floor=0.0):

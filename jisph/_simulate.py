@@ -155,12 +155,9 @@ class Simulation:
             raise SimulationError(code, int(state.step), float(state.time), state,
                                   "too many reallocations")
         before = self._key()
+        # the list held at the chunk start is still valid when only the pair table overflowed
         if code & (Code.NEIGHBOR_OVERFLOW | Code.CELL_OVERFLOW):
             self.nbrs = nb.grown(self.spec, self.nbrs, state.position, code)
-        else:
-            self.nbrs = nb.allocate(self.spec, state.position,
-                                    min_capacity=self.nbrs.idx.shape[1],
-                                    min_cell_capacity=self.nbrs.cell_list_capacity)
         if code & Code.PAIR_OVERFLOW:
             self.pair_capacity = int(math.ceil(self.pair_capacity * nb.GROWTH))
             if self.pair_capacity > self.nbrs.idx.shape[1]:
