@@ -12,9 +12,11 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._cases import Case, CaseError, available_cases, load_case  # noqa: E402
 from ._geometry import Geometry  # noqa: E402
 from ._neighbors import NeighborSpec  # noqa: E402
 from ._pressure import PPESystem, SolveInfo, dense_solve, make_cg_solve  # noqa: E402
+from ._run import Result, simulate  # noqa: E402
 from ._results import Code, SimulationError, describe  # noqa: E402
 from ._scenes import Scene, column_collapse, still_tank  # noqa: E402
 from ._simulate import CapacityWarning, ConvergenceWarning, LostWarning, Simulation  # noqa: E402,E501
@@ -24,6 +26,7 @@ from ._step import SceneConfig, StepInfo, initial_state, make_step  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
+    "Case", "CaseError", "Result", "available_cases", "load_case", "simulate",
     "CapacityWarning", "Code", "ConvergenceWarning", "LostWarning", "Geometry", "Kind",
     "NeighborSpec",
     "PPESystem", "Params", "ParticleState", "Scene", "SceneConfig", "Simulation",

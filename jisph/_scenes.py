@@ -114,55 +114,124 @@ def front_position(state, dr) -> float:
     return float(np.max(x[fluid & act, 0]) + 0.5 * dr)
 
 
-# Ozmen-Cagatay, Kocaman & Guzel (2014), geometry as reconstructed in CASES.md
-OZMEN = dict(
-    h0=0.25,  # still-water depth in the reservoir (m), reconstructed
-    reservoir=4.65,  # back wall to gate (m), reconstructed
-    downstream=4.25,  # gate to the open end (m), reconstructed
-    hump_toe=1.4,  # upstream toe of the hump, downstream of the gate (m), reconstructed
-    hump_base=1.0,  # symmetric triangle base (m), slopes 0.15, reconstructed
-    hump_height=0.075,  # (m), reconstructed; crest at x = 1.9 m (X = 7.6)
-    wall_height=0.45,  # back-wall height of the model (m), enough for the run-up
-)
+def _bed_polyline(case):
+    """The channel's solid boundary (solid on the right) from the [geometry] of a case."""
+    from ._cases import CaseError
+
+    g = case["geometry"]
+    x0, x1, top = g["x_start"], g["x_end"], g["wall_height"]
+    pieces = []
+    for k, f in enumerate(g["bed"]):
+        where = f"{case.path}: geometry.bed[{k}]"
+        if f["shape"] == "triangle":
+            if not (f["base"] > 0 and f["height"] > 0):
+                raise CaseError(f"{where}: base = {f['base']}, height = {f['height']}: both "
+                                "must be > 0")
+            pts = [(f["toe"], 0.0), (f["toe"] + 0.5 * f["base"], f["height"]),
+                   (f["toe"] + f["base"], 0.0)]
+        elif f["shape"] == "rectangle":
+            if not (f["x1"] > f["x0"] and f["height"] > 0):
+                raise CaseError(f"{where}: x0 = {f['x0']}, x1 = {f['x1']}, height = "
+                                f"{f['height']}: need x1 > x0 and height > 0")
+            pts = [(f["x0"], 0.0), (f["x0"], f["height"]), (f["x1"], f["height"]),
+                   (f["x1"], 0.0)]
+        else:
+            try:
+                pts = [(float(a), float(b)) for a, b in f["points"]]
+            except (TypeError, ValueError):
+                raise CaseError(f"{where}.points = {f['points']!r}: expected [[x, y], ...] "
+                                "numbers") from None
+            xs = [p[0] for p in pts]
+            if len(pts) < 2 or any(b <= a for a, b in zip(xs, xs[1:])):
+                raise CaseError(f"{where}.points: x must be strictly increasing (the bed is a "
+                                f"function of x), got x = {xs}")
+        if pts[0][0] < x0 or pts[-1][0] > x1:
+            raise CaseError(f"{where} spans x = [{pts[0][0]}, {pts[-1][0]}]: it must lie "
+                            f"inside the channel [{x0}, {x1}]")
+        if any(not 0 <= p[1] < top for p in pts):
+            raise CaseError(f"{where}: bed elevations must lie in [0, wall_height = {top})")
+        pieces.append(pts)
+    pieces.sort(key=lambda p: p[0][0])
+    for a, b in zip(pieces, pieces[1:]):
+        if b[0][0] < a[-1][0]:
+            raise CaseError(f"{case.path}: geometry.bed features overlap at x = "
+                            f"[{b[0][0]}, {a[-1][0]}]")
+    pts = [(x0, top)]
+    if not pieces or pieces[0][0][0] > x0:
+        pts.append((x0, 0.0))  # else the back wall comes down onto the first feature
+    for p in pieces:
+        pts.extend(p)
+    if pts[-1][0] < x1:
+        pts.append((x1, 0.0))
+    if g["closed_end"]:
+        pts.append((x1, top))
+    out = [pts[0]]
+    for p in pts[1:]:  # drop repeated vertices (a feature starting on the floor)
+        if abs(p[0] - out[-1][0]) > 1e-12 or abs(p[1] - out[-1][1]) > 1e-12:
+            out.append(p)
+    return np.array(out, dtype=float)
 
 
-def hump_bed(g=OZMEN):
-    """Bed polyline (solid below), x from the gate, including the back wall."""
-    crest = g["hump_toe"] + 0.5 * g["hump_base"]
-    return np.array([
-        [-g["reservoir"], g["wall_height"]], [-g["reservoir"], 0.0], [g["hump_toe"], 0.0],
-        [crest, g["hump_height"]], [g["hump_toe"] + g["hump_base"], 0.0],
-        [g["downstream"], 0.0]])
-
-
-def ozmen_cagatay_2014(dr=0.02, params=None, geometry=None, **config_kw):
-    """Dry-bed dam break over a triangular hump with a free outfall at x = 4.25 m."""
-    g = dict(OZMEN, **(geometry or {}))
-    probe = SceneConfig(dr=dr, **config_kw)
-    params = _params(params, g["h0"], probe.jdtype)
-    bed = hump_bed(g)
-    fluid = geo.lattice_block(-g["reservoir"], 0.0, 0.0, g["h0"], dr)
-    geom = geo.build([bed], geo.clear_of_walls(fluid, [bed], dr), dr)
-    park = park_lattice(geom, params, probe)
-    config = SceneConfig(dr=dr, open_end_x=g["downstream"], park=park, **config_kw)
-    spec = neighbor_spec(geom, params, config, headroom=0.5 * g["h0"])
-    return Scene(config, spec, geom, params, initial_state(geom, params, config),
-                 info=dict(case="ozmen_cagatay_2014", geometry=g))
-
-
-def level(state, x_stations, dr, floor=0.0):
-    """Water-surface elevation above the channel floor at stations x (host, numpy).
-
-    Method: the highest active fluid particle whose x lies within dr of the station, plus dr/2
-    (its half cell); where none lies within dr the bed there is dry and the level is `floor`.
-    Accuracy: ±dr/2 on a flat resolved surface (tested), coarser on breaking fronts.
-    """
-    x = np.asarray(state.position)
-    fl = (np.asarray(state.kind) == 0) & np.asarray(state.active)
-    px, py = x[fl, 0], x[fl, 1]
-    out = np.full(len(x_stations), floor, dtype=float)
-    for k, xs in enumerate(np.asarray(x_stations, float)):
-        near = np.abs(px - xs) < dr
-        if near.any():
-            out[k] = py[near].max() + 0.5 * dr
+def bed_elevation(polyline, x):
+    """Bed elevation at x from a channel polyline (the highest solid surface below the water:
+    on a vertical face, its top)."""
+    poly = np.asarray(polyline, float)
+    inner = poly[1:-1] if len(poly) > 2 else poly
+    x = np.asarray(x, float)
+    xs, ys = inner[:, 0], inner[:, 1]
+    out = np.zeros_like(x)
+    for a, b, ya, yb in zip(xs[:-1], xs[1:], ys[:-1], ys[1:]):
+        if b > a:
+            inside = (x >= a) & (x <= b)
+            out = np.where(inside, np.maximum(out, ya + (yb - ya) * (x - a) / (b - a)), out)
+        else:  # vertical face
+            out = np.where(np.abs(x - a) < 1e-12, np.maximum(out, max(ya, yb)), out)
     return out
+
+
+def channel_scene(case) -> Scene:
+    """The `Scene` of a declarative case (see `cases/defaults.toml`)."""
+    from ._cases import CaseError
+
+    g, dr = case["geometry"], case.dr
+    bed = _bed_polyline(case)
+    blocks = sorted(g["fluid"], key=lambda f: f["x0"])
+    for a, b in zip(blocks, blocks[1:]):
+        if b["x0"] < a["x1"] - 1e-12:
+            raise CaseError(f"{case.path}: geometry.fluid blocks overlap at x = "
+                            f"[{b['x0']}, {a['x1']}]")
+    pts = []
+    for k, f in enumerate(g["fluid"]):
+        where = f"{case.path}: geometry.fluid[{k}]"
+        for r, feat in enumerate(g["bed"]):
+            if (feat["shape"] == "rectangle" and feat["x0"] < f["x1"] and feat["x1"] > f["x0"]
+                    and f["level"] > 0):
+                raise CaseError(f"{where} overlaps the obstacle geometry.bed[{r}] (x = "
+                                f"[{feat['x0']}, {feat['x1']}]): fluid blocks may not contain "
+                                "a rectangular obstacle")
+        try:
+            block = geo.lattice_block(f["x0"], f["x1"], 0.0, f["level"], dr)
+        except ValueError as e:
+            raise CaseError(f"{where}: {e}") from None
+        kept = geo.clear_of_walls(block, [bed], dr)
+        if len(kept) == 0:
+            raise CaseError(f"{where} lies entirely inside the bed: no fluid particle fits")
+        pts.append(kept)
+    geom = geo.build([bed], np.concatenate(pts), dr)
+    solver = dict(case["solver"])
+    depth = max(f["level"] for f in g["fluid"])
+    probe = SceneConfig(dr=dr, **solver)
+    phys = dict(case["physics"])
+    try:
+        params = Params.create(u_ref=math.sqrt(phys["g"] * depth) if phys["g"] > 0 else 1.0,
+                               dtype=probe.jdtype, **phys)
+    except (TypeError, ValueError) as e:
+        raise CaseError(f"{case.path}: [physics]: {e}") from None
+    if g["closed_end"]:
+        config = probe
+    else:
+        config = SceneConfig(dr=dr, open_end_x=g["x_end"],
+                             park=park_lattice(geom, params, probe), **solver)
+    spec = neighbor_spec(geom, params, config, headroom=depth)
+    info = dict(case=case.name, geometry=g, bed=bed)
+    return Scene(config, spec, geom, params, initial_state(geom, params, config), info=info)

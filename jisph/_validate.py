@@ -59,3 +59,50 @@ def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, c
     all_err = np.concatenate([v["error"] for v in out["series"].values()])
     out["mean"], out["max"] = float(all_err.mean()), float(all_err.max())
     return out
+
+
+def compare(result) -> list:
+    """Eq. (22) against every data set the case lists in ``[outputs] data``.
+
+    kinds: "level" (columns t_s, x_m, h_m: the level at (x, t), points with h = 0 left out
+    since eq. 22 divides by it; only t <= t_max), "front" (T, Z with T = t sqrt(2g/a),
+    Z = front/a from the back wall; optional series; only Z <= x_max/a), "profiles"
+    (t_s, x_cm, y_cm: the level at the measured points).
+    Returns one dict per data set: name, kind, n, mean, max, and the points compared.
+    """
+    out = []
+    case = result.case
+    x0 = case["geometry"]["x_start"]
+    t_run = result.t[-1]
+    for entry in case["outputs"]["data"]:
+        kind, name = entry["kind"], entry["file"]
+        if kind == "level":
+            d = read_csv(name, required=("t_s", "x_m", "h_m"))
+            t, x, meas = d["t_s"], d["x_m"], d["h_m"]
+            keep = (meas > 1e-9) & (t <= min(entry.get("t_max", np.inf), t_run) + 1e-12)
+            keep &= (x >= result.x[0]) & (x <= result.x[-1])
+            t, x, meas = t[keep], x[keep], meas[keep]
+            comp = result.level(x, t)
+        elif kind == "front":
+            d = read_csv(name, required=("T", "Z"))
+            a = entry["a"]
+            scale = math.sqrt(2 * 9.81 / a)
+            t = d["T"] / scale
+            keep = (t <= t_run + 1e-12) & (d["T"] > 0)
+            if "x_max" in entry:
+                keep &= d["Z"] * a <= entry["x_max"] - x0
+            t, meas = t[keep], d["Z"][keep]
+            x = meas * a
+            comp = (np.interp(t, result.t, result.front) - x0) / a
+        else:
+            d = read_csv(name, required=("t_s", "x_cm", "y_cm"))
+            t, x, meas = d["t_s"], d["x_cm"] / 100.0, d["y_cm"] / 100.0
+            keep = (t <= t_run + 1e-12) & (x >= result.x[0]) & (x <= result.x[-1])
+            t, x, meas = t[keep], x[keep], meas[keep]
+            comp = result.level(x, t)
+        err = relative_error(comp, meas)
+        out.append(dict(name=name, kind=kind, n=int(len(err)),
+                        mean=float(err.mean()) if len(err) else math.nan,
+                        max=float(err.max()) if len(err) else math.nan,
+                        t=t, x=x, measured=meas, computed=comp, error=err))
+    return out

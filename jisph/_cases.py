@@ -1,0 +1,238 @@
+"""Declarative cases: a TOML file per scene in `cases/`, read over `cases/defaults.toml`.
+
+    case = load_case("ozmen_cagatay_2014", dr=0.025, t_end=2.0, **{"physics.beta": 0.92})
+    scene = case.build()
+
+Files are parsed as data only (`tomllib`: no code, no tags). Every key must exist in the defaults
+file with the same type; an unknown or mistyped key is an error naming the key, the value, what
+is allowed and the file. Overrides use the same names: a bare key that is unique across the
+sections (``dr``, ``t_end``, ``beta``) or ``section.key``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import pathlib
+import tomllib
+
+CASES_DIR = pathlib.Path(__file__).resolve().parent.parent / "cases"
+DEFAULTS = CASES_DIR / "defaults.toml"
+
+# keys allowed inside the array-of-table entries, with their types
+_BED_KEYS = {
+    "triangle": {"shape": str, "toe": float, "base": float, "height": float},
+    "rectangle": {"shape": str, "x0": float, "x1": float, "height": float},
+    "polyline": {"shape": str, "points": list},
+}
+_FLUID_KEYS = {"x0": float, "x1": float, "level": float}
+_DATA_KEYS = {"file": str, "kind": str, "t_max": float, "a": float, "x_max": float}
+DATA_KINDS = ("level", "front", "profiles")
+
+
+class CaseError(ValueError):
+    """A case file or override is invalid; the message names the key, value and file."""
+
+
+def available_cases() -> dict:
+    """``{name: description}`` of the case files in `cases/`."""
+    out = {}
+    for path in sorted(CASES_DIR.glob("*.toml")):
+        if path.name == DEFAULTS.name:
+            continue
+        with open(path, "rb") as fh:
+            out[path.stem] = tomllib.load(fh).get("case", {}).get("description", "")
+    return out
+
+
+def _read(path: pathlib.Path) -> dict:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as e:
+        raise CaseError(f"{path}: not valid TOML: {e}") from None
+
+
+def _type_name(t) -> str:
+    return {float: "a number", int: "an integer", bool: "true/false", str: "a string",
+            list: "a list", dict: "a table"}[t]
+
+
+def _coerce(value, default, where: str):
+    """`value` converted to the type of `default`, or a CaseError."""
+    t = type(default)
+    if t is bool:
+        if not isinstance(value, bool):
+            raise CaseError(f"{where} = {value!r}: expected {_type_name(bool)}")
+        return value
+    if t in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise CaseError(f"{where} = {value!r}: expected {_type_name(t)}")
+        if t is int and not float(value).is_integer():
+            raise CaseError(f"{where} = {value!r}: expected {_type_name(int)}")
+        if not math.isfinite(float(value)):
+            raise CaseError(f"{where} = {value!r}: expected a finite number")
+        return t(value)
+    if not isinstance(value, t):
+        raise CaseError(f"{where} = {value!r}: expected {_type_name(t)}")
+    return value
+
+
+def _check_table(entry, keys: dict, where: str, required=None):
+    if not isinstance(entry, dict):
+        raise CaseError(f"{where} = {entry!r}: expected a table")
+    for k, v in entry.items():
+        if k not in keys:
+            raise CaseError(f"{where}: unknown key {k!r}; allowed: {', '.join(keys)}")
+        t = keys[k]
+        if t is float and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise CaseError(f"{where}.{k} = {v!r}: expected a number")
+        if t is not float and not isinstance(v, t):
+            raise CaseError(f"{where}.{k} = {v!r}: expected {_type_name(t)}")
+    missing = [k for k in (required or keys) if k not in entry]
+    if missing:
+        raise CaseError(f"{where}: missing key(s) {', '.join(missing)}")
+    return {k: float(v) if keys[k] is float else v for k, v in entry.items()}
+
+
+def _merge(defaults: dict, case: dict, path) -> dict:
+    out = copy.deepcopy(defaults)
+    for section, table in case.items():
+        if section not in defaults:
+            raise CaseError(f"{path}: unknown section [{section}]; allowed: "
+                            f"{', '.join(defaults)}")
+        if not isinstance(table, dict):
+            raise CaseError(f"{path}: {section} = {table!r} must be a table [{section}]")
+        for key, value in table.items():
+            if key not in defaults[section]:
+                raise CaseError(f"{path}: unknown key {section}.{key}; allowed in [{section}]: "
+                                f"{', '.join(defaults[section])}")
+            out[section][key] = _coerce(value, defaults[section][key],
+                                        f"{path}: {section}.{key}")
+    return out
+
+
+def _override(settings: dict, key: str, value, path) -> None:
+    if "." in key:
+        section, name = key.split(".", 1)
+        if section not in settings or name not in settings[section]:
+            raise CaseError(f"override {key!r}: no such key (case {path})")
+    else:
+        hits = [s for s, table in settings.items() if key in table]
+        if not hits:
+            raise CaseError(f"override {key!r}: no such key (case {path}); allowed: "
+                            + ", ".join(f"{s}.{k}" for s, t in settings.items() for k in t))
+        if len(hits) > 1:
+            raise CaseError(f"override {key!r} is ambiguous: use one of "
+                            + ", ".join(f"{s}.{key}" for s in hits))
+        section, name = hits[0], key
+    settings[section][name] = _coerce(value, settings[section][name], f"override {key}")
+
+
+def _validate(s: dict, path) -> None:
+    def bad(key, value, allowed):
+        raise CaseError(f"{path}: {key} = {value!r}; allowed: {allowed}")
+
+    if not s["resolution"]["dr"] > 0:
+        bad("resolution.dr", s["resolution"]["dr"], "a spacing > 0 (m)")
+    if not s["run"]["t_end"] > 0:
+        bad("run.t_end", s["run"]["t_end"], "an end time > 0 (s)")
+    if not s["run"]["sample_interval"] > 0:
+        bad("run.sample_interval", s["run"]["sample_interval"], "> 0 (s)")
+    if s["run"]["chunk_steps"] < 1:
+        bad("run.chunk_steps", s["run"]["chunk_steps"], "an integer >= 1")
+    g = s["geometry"]
+    if not g["x_end"] > g["x_start"]:
+        bad("geometry.x_end", g["x_end"], f"> geometry.x_start = {g['x_start']}")
+    if not g["wall_height"] > 0:
+        bad("geometry.wall_height", g["wall_height"], "> 0 (m)")
+    beds = []
+    for k, entry in enumerate(g["bed"]):
+        where = f"{path}: geometry.bed[{k}]"
+        shape = entry.get("shape") if isinstance(entry, dict) else None
+        if shape not in _BED_KEYS:
+            raise CaseError(f"{where}.shape = {shape!r}; allowed: {', '.join(_BED_KEYS)}")
+        beds.append(_check_table(entry, _BED_KEYS[shape], where))
+    g["bed"] = beds
+    g["fluid"] = [_check_table(e, _FLUID_KEYS, f"{path}: geometry.fluid[{k}]")
+                  for k, e in enumerate(g["fluid"])]
+    if not g["fluid"]:
+        raise CaseError(f"{path}: geometry.fluid is empty: a case needs water")
+    for k, f in enumerate(g["fluid"]):
+        if not (g["x_start"] <= f["x0"] < f["x1"] <= g["x_end"]):
+            raise CaseError(f"{path}: geometry.fluid[{k}] spans x = [{f['x0']}, {f['x1']}]: "
+                            f"it must lie inside the channel [{g['x_start']}, {g['x_end']}] "
+                            "with x0 < x1")
+        if not 0 < f["level"] < g["wall_height"]:
+            raise CaseError(f"{path}: geometry.fluid[{k}].level = {f['level']}: allowed 0 < "
+                            f"level < geometry.wall_height = {g['wall_height']}")
+    o = s["outputs"]
+    for name in ("length_scale", "time_scale"):
+        if not o[name] > 0:
+            bad(f"outputs.{name}", o[name], "> 0")
+    for name in ("gauges", "profile_times"):
+        for v in o[name]:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                bad(f"outputs.{name}", o[name], "a list of numbers")
+    data = []
+    for k, entry in enumerate(o["data"]):
+        d = _check_table(entry, _DATA_KEYS, f"{path}: outputs.data[{k}]",
+                         required=("file", "kind"))
+        if d["kind"] not in DATA_KINDS:
+            raise CaseError(f"{path}: outputs.data[{k}].kind = {d['kind']!r}; allowed: "
+                            f"{', '.join(DATA_KINDS)}")
+        data.append(d)
+    o["data"] = data
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    """A validated case: its name, file and merged settings (sections of dicts)."""
+
+    name: str
+    path: pathlib.Path
+    settings: dict
+
+    def __getitem__(self, section):
+        return self.settings[section]
+
+    @property
+    def dr(self) -> float:
+        return self.settings["resolution"]["dr"]
+
+    @property
+    def t_end(self) -> float:
+        return self.settings["run"]["t_end"]
+
+    def build(self):
+        """The `Scene` (geometry, config, params, initial state) of this case."""
+        from ._scenes import channel_scene
+
+        return channel_scene(self)
+
+    def replace(self, **overrides) -> "Case":
+        s = copy.deepcopy(self.settings)
+        for k, v in overrides.items():
+            _override(s, k, v, self.path)
+        _validate(s, self.path)
+        return Case(self.name, self.path, s)
+
+
+def load_case(name_or_path, **overrides) -> Case:
+    """Read a case by name (a file in `cases/`) or path, apply `overrides`, validate.
+
+    Raises `CaseError` naming the problem (unknown case, key, type or value, and the file).
+    """
+    p = pathlib.Path(str(name_or_path))
+    if p.suffix != ".toml":
+        p = CASES_DIR / f"{name_or_path}.toml"
+    if not p.is_file() or p.resolve() == DEFAULTS.resolve():
+        raise CaseError(f"unknown case {str(name_or_path)!r}; available: "
+                        f"{', '.join(available_cases())} (or a path to a .toml file)")
+    settings = _merge(_read(DEFAULTS), _read(p), p)
+    for k, v in overrides.items():
+        if v is not None:
+            _override(settings, k, v, p)
+    _validate(settings, p)
+    return Case(p.stem, p, settings)

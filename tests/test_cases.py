@@ -1,0 +1,150 @@
+"""Declarative cases: every case builds and runs, geometry is sound, bad input is refused with
+a message naming the key, and an open end conserves the water it lets out."""
+
+import pathlib
+
+import numpy as np
+import pytest
+
+import jisph
+from jisph import _geometry as geo
+from jisph._cases import CaseError, available_cases, load_case
+from jisph._state import Kind
+
+DRAIN = pathlib.Path(__file__).parent / "data" / "drain.toml"
+CASES = sorted(available_cases())
+
+
+def test_all_six_cases_are_there():
+    assert set(CASES) == {"ozmen_cagatay_2014", "soares_frazao_2002", "koshizuka_1995",
+                          "martin_moyce_1952", "still_tank", "spheric_test5"}
+
+
+@pytest.fixture(scope="module", params=CASES)
+def built(request):
+    case = load_case(request.param)
+    return case, case.build()
+
+
+def test_geometry_is_sound(built):
+    case, scene = built
+    g, dr = scene.geometry, case.dr
+    fluid = g.position[g.kind == Kind.FLUID]
+    bed = scene.info["bed"]
+    # no fluid particle inside or within dr/2 of a wall
+    dist, side = geo.segment_distance(fluid, bed)
+    assert np.all(side > 0) and dist.min() >= 0.5 * dr * (1 - 1e-9)
+    # fluid lattice spacing preserved: nearest neighbour at dr (±2 % where blocks are fitted)
+    d = np.sqrt(((fluid[:300, None] - fluid[None]) ** 2).sum(-1))
+    d[d == 0] = np.inf
+    assert np.allclose(d.min(1), dr, rtol=0.02)
+    # wall particles sit dr/2 inside the solid (up to dr/sqrt(2) at mitred corners), about dr
+    # apart
+    walls = g.position[g.kind == Kind.WALL]
+    dw, sw = geo.segment_distance(walls, bed)
+    assert np.all(sw < 0)
+    assert np.all(dw > 0.5 * dr * (1 - 1e-6)) and np.all(dw < 0.5**0.5 * dr * (1 + 1e-6))
+    assert np.median(dw) == pytest.approx(0.5 * dr, rel=1e-6)
+    dd = np.sqrt(((walls[:, None] - walls[None]) ** 2).sum(-1))
+    dd[dd == 0] = np.inf
+    assert np.all(dd.min(1) > 0.5 * dr) and np.all(dd.min(1) < 1.3 * dr)
+    # dummy lines complete: each dummy copies a wall particle, and a wall particle away from
+    # the ends has its two dummies behind it along its normal
+    dummies = np.nonzero(g.kind == Kind.DUMMY)[0]
+    assert np.all(g.kind[g.mirror[dummies]] == Kind.WALL)
+    counts = np.bincount(g.mirror[dummies], minlength=len(g.kind))
+    wall_idx = np.nonzero(g.kind == Kind.WALL)[0]
+    assert np.mean(counts[wall_idx] >= 2) > 0.9
+
+
+def test_normals_on_slopes():
+    case = load_case("ozmen_cagatay_2014", dr=0.025)
+    g = case.build().geometry
+    w = g.kind == Kind.WALL
+    x, n = g.position[w], g.normal[w]
+    up = (x[:, 0] > 1.45) & (x[:, 0] < 1.85)  # upstream face of the hump, slope 0.15
+    down = (x[:, 0] > 1.95) & (x[:, 0] < 2.35)
+    s = 0.075 / 0.5
+    expect_up = np.array([s, -1.0]) / np.hypot(s, 1)  # into the solid, normal to the slope
+    expect_dn = np.array([-s, -1.0]) / np.hypot(s, 1)
+    assert up.sum() > 10 and down.sum() > 10
+    assert np.allclose(n[up], expect_up, atol=1e-6)
+    assert np.allclose(n[down], expect_dn, atol=1e-6)
+
+
+def test_every_case_runs_a_few_steps(built):
+    case, scene = built
+    sim = scene.simulation(chunk_steps=4)
+    st = sim.advance(4 * float(scene.state.dt) * 0.999)
+    assert st.step >= 3
+    assert np.all(np.isfinite(np.asarray(st.position)))
+    assert np.all(np.isfinite(np.asarray(st.pressure)))
+    assert sim.lost == 0
+
+
+@pytest.mark.parametrize("over, match", [
+    ({"resolution.dr": -0.01}, "resolution.dr = -0.01"),
+    ({"t_end": 0.0}, "run.t_end = 0.0"),
+    ({"beta": "high"}, "beta = 'high': expected a number"),
+    ({"solver.viscosity": 1}, "viscosity = 1: expected true/false"),
+    ({"nonsense": 1}, "override 'nonsense': no such key"),
+    ({"physics.beta": 1.5}, r"beta must lie in \(0.0, 1.0\)"),
+    ({"solver.laplacian": "magic"}, "laplacian = 'magic'; allowed: projection, brookshaw"),
+])
+def test_bad_overrides_name_the_key(over, match):
+    with pytest.raises((CaseError, ValueError), match=match):
+        load_case("still_tank", **over).build()
+
+
+def _case_file(tmp_path, text):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text, match", [
+    ("[geometry]\nx_strat = 1.0\n", "unknown key geometry.x_strat"),
+    ("[geometri]\n", r"unknown section \[geometri\]"),
+    ("[geometry]\nwall_height = 'tall'\n", "expected a number"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 2.0, level = 0.2}]\n", "inside the channel"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, levl = 0.2}]\n", "unknown key 'levl'"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "bed = [{shape = 'polyline', points = [[0.2, 0.0], [0.1, 0.1], [0.3, 0.0]]}]\n",
+     "function of x"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "bed = [{shape = 'rectangle', x0 = 0.2, x1 = 0.3, height = 0.1}]\n", "obstacle"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "bed = [{shape = 'circle'}]\n", "shape = 'circle'; allowed"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "[outputs]\ndata = [{file = 'x.csv', kind = 'pressure'}]\n", "kind = 'pressure'"),
+    ("[geometry\n", "not valid TOML"),
+])
+def test_bad_case_files_name_the_key_and_file(tmp_path, text, match):
+    p = _case_file(tmp_path, text)
+    with pytest.raises(CaseError, match=match) as e:
+        load_case(p).build()
+    assert "bad.toml" in str(e.value) or "override" in str(e.value)
+
+
+def test_unknown_case_lists_the_known_ones():
+    with pytest.raises(CaseError, match="unknown case 'ozmen'.*ozmen_cagatay_2014"):
+        load_case("ozmen")
+
+
+def test_open_end_conserves_the_water_it_lets_out():
+    """Water slides down a slope and out of the open end; every fluid particle is either in
+    the channel or counted as outflow (or as lost), nothing re-enters, nothing goes non-finite.
+    Measured: 150 of 168 particles leave by 0.9 s; a one-particle film (18) stays on the slope."""
+    r = jisph.simulate(DRAIN)
+    n0 = r.scene.geometry.n_fluid
+    kind = np.asarray(r.state.kind)
+    remaining = int(np.asarray(r.state.active)[kind == Kind.FLUID].sum())
+    dr2 = r.case.dr**2
+    assert np.isclose(r.outflow[-1] / dr2 + r.lost[-1] + remaining, n0)
+    assert np.all(np.diff(r.outflow) >= 0)  # nothing re-enters
+    assert r.outflow[-1] / dr2 >= 0.85 * n0
+    assert np.all(np.isfinite(np.asarray(r.state.position)))
+    x = np.asarray(r.state.position)[kind == Kind.FLUID]
+    act = np.asarray(r.state.active)[kind == Kind.FLUID]
+    assert np.all(x[act, 0] <= r.case["geometry"]["x_end"])
+    assert np.all(x[~act, 1] < -0.05)  # the departed sit on the parking lattice below
