@@ -64,8 +64,8 @@ def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, c
 def compare(result) -> list:
     """Eq. (22) against every data set the case lists in ``[outputs] data``.
 
-    kinds: "level" (columns t_s, x_m, h_m: the level at (x, t), points with h = 0 left out
-    since eq. 22 divides by it; only t <= t_max), "front" (T, Z with T = t sqrt(2g/a),
+    kinds: "level" (columns t_s, x_m, h_m: the level at (x, t); only depths h > 2 dr, which
+    the particles resolve, since eq. 22 divides by h; only t <= t_max, x <= x_max), "front" (T, Z with T = t sqrt(2g/a),
     Z = front/a from the back wall; optional series; only Z <= x_max/a), "profiles"
     (t_s, x_cm, y_cm: the level at the measured points).
     Returns one dict per data set: name, kind, n, mean, max, and the points compared.
@@ -79,8 +79,9 @@ def compare(result) -> list:
         if kind == "level":
             d = read_csv(name, required=("t_s", "x_m", "h_m"))
             t, x, meas = d["t_s"], d["x_m"], d["h_m"]
-            keep = (meas > 1e-9) & (t <= min(entry.get("t_max", np.inf), t_run) + 1e-12)
-            keep &= (x >= result.x[0]) & (x <= result.x[-1])
+            # eq. (22) divides by the depth: only depths the particles resolve (> 2 dr)
+            keep = (meas > 2 * case.dr) & (t <= min(entry.get("t_max", np.inf), t_run) + 1e-12)
+            keep &= (x >= result.x[0]) & (x <= min(result.x[-1], entry.get("x_max", np.inf)))
             t, x, meas = t[keep], x[keep], meas[keep]
             comp = result.level(x, t)
         elif kind == "front":
