@@ -169,6 +169,22 @@ def lattice_block(x0, x1, y0, y1, dr):
     return np.stack([xx.ravel(), yy.ravel()], axis=1)
 
 
+def fill_block(x0, x1, level, dr):
+    """Fluid at spacing exactly dr (every particle has mass ρ0 dr²): round((x1−x0)/dr) columns
+    from x0 and round(level/dr) rows from the floor y = 0, at cell centres.
+
+    Returns ``(points, (width, depth))`` with the width and depth the particles represent,
+    which differ from the requested ones by less than dr/2 when they are not multiples of dr.
+    """
+    nx, ny = int(round((x1 - x0) / dr)), int(round(level / dr))
+    if nx < 1 or ny < 1:
+        raise ValueError(f"fluid block [{x0}, {x1}] x [0, {level}] is smaller than one "
+                         f"spacing dr = {dr}")
+    xx, yy = np.meshgrid(x0 + (np.arange(nx) + 0.5) * dr, (np.arange(ny) + 0.5) * dr,
+                         indexing="ij")
+    return np.stack([xx.ravel(), yy.ravel()], axis=1), (nx * dr, ny * dr)
+
+
 def clear_of_walls(points, polylines, dr, clearance=0.5):
     """Keep the points on the fluid side of every polyline and at least clearance·dr from it."""
     keep = np.ones(len(points), dtype=bool)

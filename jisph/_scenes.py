@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 
@@ -14,6 +15,10 @@ from . import _kernels as K
 from ._neighbors import NeighborSpec
 from ._state import Params
 from ._step import SceneConfig, initial_state
+
+
+class GeometryWarning(UserWarning):
+    """A case quantity that the particle lattice cannot represent exactly."""
 
 
 @dataclasses.dataclass
@@ -210,9 +215,16 @@ def channel_scene(case) -> Scene:
                                 f"[{feat['x0']}, {feat['x1']}]): fluid blocks may not contain "
                                 "a rectangular obstacle")
         try:
-            block = geo.lattice_block(f["x0"], f["x1"], 0.0, f["level"], dr)
+            block, (width, depth) = geo.fill_block(f["x0"], f["x1"], f["level"], dr)
         except ValueError as e:
             raise CaseError(f"{where}: {e}") from None
+        for name, want, got in (("level", f["level"], depth), ("x1 - x0", f["x1"] - f["x0"],
+                                                                width)):
+            if abs(got - want) > 0.1 * dr:
+                warnings.warn(f"{where}: {name} = {want:g} m is {want / dr:.2f} dr; the "
+                              f"particles (spacing dr = {dr:g} m, mass rho0 dr^2) represent "
+                              f"{got:g} m. Choose dr = {name} / n to represent it exactly.",
+                              GeometryWarning, stacklevel=3)
         kept = geo.clear_of_walls(block, [bed], dr)
         if len(kept) == 0:
             raise CaseError(f"{where} lies entirely inside the bed: no fluid particle fits")

@@ -148,3 +148,18 @@ def test_open_end_conserves_the_water_it_lets_out():
     act = np.asarray(r.state.active)[kind == Kind.FLUID]
     assert np.all(x[act, 0] <= r.case["geometry"]["x_end"])
     assert np.all(x[~act, 1] < -0.05)  # the departed sit on the parking lattice below
+
+
+def test_fluid_blocks_hold_exactly_their_volume():
+    """Every particle has mass rho0 dr^2: a block holds round(level/dr) rows at spacing dr
+    (stretching the lattice to fit would add or drop a row's volume), and a level that is not
+    a multiple of dr is reported with the level the particles represent."""
+    case = load_case("still_tank")
+    g = case.build().geometry
+    fluid = g.position[g.kind == Kind.FLUID]
+    assert len(fluid) == round(1.0 / case.dr) * round(0.5 / case.dr)
+    assert np.isclose(fluid[:, 1].max() + case.dr / 2, 0.5)
+    from jisph._scenes import GeometryWarning
+
+    with pytest.warns(GeometryWarning, match=r"level = 0.5 m is 16.67 dr.*represent 0.51 m"):
+        load_case("still_tank", dr=0.03).build()

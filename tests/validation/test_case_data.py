@@ -1,0 +1,46 @@
+"""Slow validation gates of the declarative cases against measured data (issue 3), and still
+water over the uneven beds.
+
+    .venv/bin/python -m pytest -q -m slow tests/validation/test_case_data.py
+"""
+
+import math
+import pathlib
+
+import numpy as np
+import pytest
+
+import jisph
+from jisph._state import Kind
+from jisph._validate import compare
+
+DATA = pathlib.Path(__file__).parent.parent / "data"
+
+
+@pytest.mark.slow
+def test_spheric_test5_profiles_within_5_percent():
+    r = jisph.simulate("spheric_test5")
+    (cmp,) = compare(r)
+    assert cmp["n"] >= 400  # every measured snapshot point inside the channel
+    assert cmp["mean"] <= 0.05
+
+
+@pytest.mark.slow
+def test_martin_moyce_front_within_5_percent_from_the_case_file():
+    r = jisph.simulate("martin_moyce_1952")
+    (cmp,) = compare(r)
+    assert cmp["n"] >= 20
+    assert cmp["mean"] <= 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["still_hump", "still_sill"])
+def test_still_water_over_uneven_beds(name):
+    r = jisph.simulate(DATA / f"{name}.toml")
+    st = r.state
+    fluid = np.asarray(st.kind) == Kind.FLUID
+    speed = np.linalg.norm(np.asarray(st.velocity), axis=1)[fluid]
+    level = r.case["geometry"]["fluid"][0]["level"]
+    x = np.asarray(st.position)[fluid]
+    assert x[:, 1].min() > -1e-9  # nothing went through the bed
+    assert speed.max() < 1e-3 * math.sqrt(9.81 * level)
