@@ -1,4 +1,5 @@
-"""Command line: ``jisph list``, ``jisph run CASE --out DIR``, ``jisph validate CASE --out DIR``.
+"""Command line: ``jisph list``, ``jisph run CASE --out DIR``, ``jisph validate CASE --out DIR``,
+``jisph sweep CASE --vary beta=0.90:0.98:9 --out DIR``.
 
 Exit codes: 0 success; 2 bad input (one-line reason, nothing written); 3 the simulation stopped
 (its message; the outputs up to the last good state are written).
@@ -74,6 +75,80 @@ def _run(args):
     return 0
 
 
+def _parse_vary(items):
+    """``name=start:stop:count`` (a linspace) or ``name=v1,v2,...`` per Params field."""
+    import numpy as np
+
+    axes = {}
+    for item in items or ():
+        key, sep, raw = item.partition("=")
+        key = key.strip().removeprefix("physics.")
+        try:
+            if ":" in raw:
+                a, b, n = raw.split(":")
+                if int(n) < 1:
+                    raise ValueError
+                axes[key] = np.linspace(float(a), float(b), int(n))
+            else:
+                axes[key] = np.array([float(v) for v in raw.split(",")])
+        except ValueError:
+            _fail(f"--vary {item!r}: expected name=start:stop:count or name=v1,v2,...")
+        if not sep:
+            _fail(f"--vary {item!r}: expected name=start:stop:count")
+    if not axes:
+        _fail("sweep needs at least one --vary, e.g. --vary beta=0.90:0.98:9")
+    return axes
+
+
+def _sweep(args):
+    import numpy as np
+
+    from ._cases import CaseError, load_case
+    from ._ensemble import grid_points, params_grid, simulate_batch
+    from ._output import check_output_dir, write_csv
+    from ._run import measure_level
+
+    axes = _parse_vary(args.vary)
+    try:
+        case = load_case(args.case, **_overrides(args))
+        scene = case.build()
+        batch = params_grid(scene.params, **axes)
+    except (CaseError, ValueError, TypeError) as e:
+        _fail(str(e))
+    out = pathlib.Path(args.out)
+    try:
+        check_output_dir(out, force=args.force)
+    except FileExistsError as e:
+        _fail(str(e))
+    res = simulate_batch(scene, batch, case.t_end, chunk_steps=case["run"]["chunk_steps"])
+    o = case["outputs"]
+    stations = np.asarray(o["gauges"], float) * o["length_scale"]
+    pts = grid_points(**axes)
+    cols = {k: np.array([p[k] for p in pts]) for k in axes}
+    levels, fronts = [], []
+    for i in range(res.n):
+        st = res.member(i)
+        pos, kind, act = (np.asarray(a) for a in (st.position, st.kind, st.active))
+        levels.append(measure_level(pos, kind, act, stations, case.dr, scene.info["bed"]))
+        live = (kind == 0) & act
+        fronts.append(pos[live, 0].max() + 0.5 * case.dr if live.any() else np.nan)
+    levels = np.asarray(levels).reshape(res.n, len(stations))
+    cols["t_reached_s"] = np.asarray(res.states.time, float)
+    cols["steps"] = res.steps()
+    cols["ok"] = res.ok
+    cols["front_m"] = np.asarray(fronts)
+    for k, xs in enumerate(stations):
+        cols[f"level_x{xs:+.4f}_m"] = levels[:, k]
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "sweep.csv", cols, [f"jisph sweep of {case.name} ({case.path.name}), dr = "
+                                         f"{case.dr} m, t_end = {case.t_end} s, one compile for "
+                                         f"{res.n} members ({res.trace_count} trace(s))",
+                                         "levels at the case's gauges at the end time"])
+    print(res.summary())
+    print(f"{res.n} members in {res.wall_time:.1f} s -> {out / 'sweep.csv'}")
+    return 0 if res.ok.all() else 3
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="jisph", description=__doc__.splitlines()[0])
     ap.add_argument("--version", action="store_true", help="print the version and exit")
@@ -92,6 +167,16 @@ def main(argv=None):
         r.add_argument("--force", action="store_true",
                        help="write into an existing non-empty directory")
         r.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw = sub.add_parser("sweep", help="run a batch of parameter values in one compile (vmap)")
+    sw.add_argument("case")
+    sw.add_argument("--vary", action="append", metavar="NAME=A:B:N",
+                    help="a Params field over a linspace (or NAME=v1,v2); repeatable: grid")
+    sw.add_argument("--out", required=True)
+    sw.add_argument("--dr", type=float)
+    sw.add_argument("--t-end", type=float)
+    sw.add_argument("--dtype")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE")
+    sw.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
     if args.version:
         from . import __version__
@@ -106,6 +191,8 @@ def main(argv=None):
         return 0
     if args.cmd in ("run", "validate"):
         return _run(args)
+    if args.cmd == "sweep":
+        return _sweep(args)
     ap.print_help()
     return 2
 

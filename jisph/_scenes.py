@@ -232,7 +232,10 @@ def channel_scene(case) -> Scene:
     geom = geo.build([bed], np.concatenate(pts), dr)
     solver = dict(case["solver"])
     depth = max(f["level"] for f in g["fluid"])
-    probe = SceneConfig(dr=dr, **solver)
+    try:
+        probe = SceneConfig(dr=dr, **solver)
+    except ValueError as e:
+        raise CaseError(f"{case.path}: [solver]: {e}") from None
     phys = dict(case["physics"])
     try:
         params = Params.create(u_ref=math.sqrt(phys["g"] * depth) if phys["g"] > 0 else 1.0,
