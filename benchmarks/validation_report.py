@@ -123,13 +123,18 @@ def main(argv=None):
     runs = QUICK if args.quick else RUNS
     if args.only:
         runs = [r for r in runs if r[0] in args.only]
-    rows = []
+    rows, study_old = [], None
+    old = DOCS / "validation.json"
+    if args.only and old.exists():  # rerun some cases: keep the other rows of the last report
+        prev = json.loads(old.read_text())
+        rows = [r for r in prev["runs"] if r["case"] not in args.only]
+        study_old = prev.get("study")
     for case, over, why in runs:
         t0 = time.perf_counter()
         rows.append(run_one(case, over, why))
         print(f"{case} {over}: {time.perf_counter() - t0:.0f} s", flush=True)
         write_markdown(rows, None, DOCS / "validation.md")
-    study = None if (args.quick or args.no_study) else resolution_study()
+    study = study_old if (args.quick or args.no_study or args.only) else resolution_study()
     write_markdown(rows, study, DOCS / "validation.md")
     (DOCS / "validation.json").write_text(json.dumps(dict(machine=_machine(), runs=rows,
                                                           study=study), indent=1))
