@@ -1,0 +1,1 @@
+"""Peer comparison with PySPH (issue 5): see compare.py."""
