@@ -1,0 +1,944 @@
+"""Gradient calibration of the free-surface threshold β and the viscosity μ against measured
+free-surface profiles (issue 4).
+
+Three layers, each usable on its own:
+
+1. `smooth_level` — a differentiable water level. The depth at x is the fluid area per unit
+   length of channel,
+
+       d(x) = Σ_j  dr² · K(x − x_j)  /  Σ_c dr · K(x − x_c),        level(x) = bed(x) + d(x),
+
+   summed over the active fluid particles j (each carries the area dr² of its mass ρ0 dr²),
+   with K the normalised 1D cubic B-spline (the M4 kernel: K(u) = 2/(3w) M4(|u|/w), ∫K = 1,
+   support ±2w) of width w = `level_width`·dr. The denominator runs over the fixed column
+   centres x_c = x_lo + (c + ½) dr of the channel [x_lo, x_hi]; it is exactly 1 in the
+   interior (see below) and corrects the truncated support within 2w of an end wall. It does
+   not depend on the particles or the parameters.
+   Accuracy (measured, `tests/test_calibrate.py`): on a flat layer on the initial lattice the
+   numerator and the denominator share the same column sum, so the estimate is n·dr to
+   round-off (|error| < 1e-15 m) for any w, end walls included. For integer w/dr the B-spline
+   is moreover a partition of unity for any offset (Σ_c dr K(x − c·dr − a) = 1), so a layer
+   shifted off the columns is still exact in the interior; for w = 1.2 dr (= h) it is not
+   (the column sum ripples by 0.18 %, a shifted layer is off by 0.26 %). Default w = 2 dr: on
+   the small column collapse of the tests the misfit over μ was non-monotone with w = dr
+   (plateaus and bumps of 0.2 mm, particle noise at the front) and smooth and monotone on
+   both sides of the truth with w = 2 dr. Once the particles leave the lattice the estimate
+   carries their disorder as noise, smoothed over ±2w. It is the *equivalent depth*: where
+   the surface overturns (a plunging jet, a cavity) it is the area per length, not the upper
+   surface, so compare it only with single-valued profiles (`spheric_test5_data` drops the
+   overturned parts).
+   The particle-based level of `_scenes.level` (highest particle + dr/2) is not differentiable
+   (a max over a data-dependent set) and is not used here.
+
+2. `Rollout` / `rollout` — a differentiable forward run that returns levels at observation
+   points (t_p, x_p). The time step is fixed in advance: each interval between consecutive
+   observation times is cut into the fewest equal steps no longer than `dt_max`, so every
+   observation time is hit exactly and the schedule does not depend on the parameters (the
+   step's own CFL rule (10) is still computed and reported in `RolloutInfo.dt_rule`; a run
+   whose fixed step exceeds it by more than 5 % warns). The step is `make_step` as the
+   forward runs use it, including the neighbour list (integer indices carried, never
+   differentiated) and the CG solve, which `lax.custom_linear_solve` differentiates
+   implicitly (an adjoint CG solve, no unrolled iterations). Checkpointing policies:
+
+     "none"  plain `lax.scan`: reverse mode stores every step's residuals (memory ∝ N steps);
+     "step"  `jax.checkpoint` per step: stores each step's input carry, recomputes the step
+             in the backward pass (memory ∝ N small carries, one extra forward);
+     "sqrt"  nested scans: ⌈N/L⌉ segments of L ≈ √N steps; each segment is checkpointed and
+             so is each step inside it. The backward pass stores ⌈N/L⌉ segment carries, then,
+             segment by segment, L step carries and one step's residuals: memory ∝ 2√N small
+             carries (sub-linear), two extra forwards. Steps padding the last segment are
+             no-ops (`lax.cond`). With ``inner_checkpoint=False`` the steps inside a segment
+             are not checkpointed (one extra forward, but L steps of full residuals).
+
+   Measured (benchmarks/gradient_cost.py, 5k particles): a step's full residuals are about
+   60× its carry (the pair tables), so "none" is out of reach beyond a few tens of steps
+   (127 MB per step), "step" grows by one carry (about 2 MB, mostly the neighbour list) per
+   step, and "sqrt" stays within a few hundred MB at 4000 steps.
+
+   All three give the same numbers (tested to 1e-10 relative). The tables are allocated with
+   head room (`capacity_factor`) and are not grown during a rollout: any overflow, and any
+   fatal code, makes `Rollout.check` raise `RolloutError` (a result from an overflowed table
+   is never used).
+
+3. `calibrate` / `Objective` — the loss is the mean squared level misfit at the measured
+   points,
+
+       L(β, μ) = (1/Σw) Σ_p w_p (level(x_p, t_p; β, μ) − y_p)²      (m²; w_p = 1 by default),
+
+   and the reported misfit is its root, the RMS level error in m. It is minimised over
+   unconstrained variables θ: a parameter with bounds (lo, hi) is lo + (hi − lo)·sigmoid(θ)
+   (β: (0.8, 0.99), the paper's range), one with (lo, ∞) is lo + exp(θ) (μ: (0, ∞), so
+   μ = exp(θ) > 0). Optimisers: an optax loop (default `optax.adam`, reverse-mode gradient
+   through the checkpointed rollout), or ``optimizer="gauss-newton"``: Levenberg-Marquardt
+   on the residuals with a forward-mode Jacobian (one tangent per parameter; memory does not
+   grow with the number of steps). With two parameters the latter needs far fewer rollouts
+   (measured on the twin experiment of the tests: 8 evaluations to round-off, where Adam at
+   lr = 0.1 is not within the tolerance after 40; benchmarks/results/identifiability.json).
+
+With the hard free-surface rule (11), `SceneConfig(free_surface="hard")`, the particles'
+classification is a step function of β: d(loss)/dβ is zero almost everywhere (and undefined
+where a particle sits exactly at β ρ0), so a gradient carries no information about β.
+Calibration therefore uses the smooth rule (the default, a C¹ ramp of width ε =
+Params.surface_width around β ρ0), and `calibrate` refuses to calibrate β on a hard-rule scene.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time as _time
+import warnings
+from typing import Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _geometry as geo
+from . import _kernels as K
+from . import _neighbors as nb
+from ._results import FATAL, RECOVERABLE, Code, describe
+from ._state import Kind, Params
+from ._step import SceneConfig, initial_state, make_step, surface_weight
+
+CHECKPOINTS = ("none", "step", "sqrt")
+DEFAULT_BOUNDS = {"beta": (0.8, 0.99), "mu": (0.0, math.inf)}
+_STOP = int(RECOVERABLE | FATAL)
+
+
+class RolloutError(RuntimeError):
+    """A differentiable rollout overflowed a table or hit a fatal code; its result is invalid."""
+
+    def __init__(self, code: int, detail: str = ""):
+        self.code = Code(int(code))
+        msg = f"rollout invalid: {describe(code)}"
+        if detail:
+            msg += f" ({detail})"
+        super().__init__(msg)
+
+
+class CFLWarning(UserWarning):
+    """The fixed time step of a rollout exceeded the step's CFL rule (10)."""
+
+
+# -- 1. smooth level ---------------------------------------------------------------------------
+
+def depth_kernel(u, width):
+    """Normalised 1D cubic B-spline, K(u) = 2/(3w)·M4(|u|/w), ∫K du = 1, support |u| < 2w."""
+    q = jnp.abs(u) / width
+    inner = 1.0 - 1.5 * q**2 + 0.75 * q**3
+    outer = 0.25 * jnp.clip(2.0 - q, 0.0) ** 3
+    return (2.0 / (3.0 * width)) * jnp.where(q < 1.0, inner, outer)
+
+
+@dataclasses.dataclass(frozen=True)
+class LevelGauge:
+    """The smooth level estimator of the module docstring, for one channel.
+
+    Attributes:
+      dr: particle spacing (m); each fluid particle carries the area dr².
+      x_range: ``(x_lo, x_hi)`` of the channel the fluid can occupy (end walls).
+      width: kernel width w in units of dr (default 2; see the module docstring).
+      bed: bed elevation, a callable ``bed(x)`` (jnp) or None for a flat bed at y = 0.
+    """
+
+    dr: float
+    x_range: tuple
+    width: float = 2.0
+    bed: Optional[Callable] = None
+
+    def columns(self):
+        lo, hi = self.x_range
+        n = max(1, int(round((hi - lo) / self.dr)))
+        return lo + (np.arange(n) + 0.5) * (hi - lo) / n
+
+    def normaliser(self, x):
+        """Σ_c dr K(x − x_c) over the channel's column centres (host, numpy-compatible)."""
+        xc = jnp.asarray(self.columns())
+        w = self.width * self.dr
+        return jnp.sum(self.dr * depth_kernel(jnp.asarray(x)[..., None] - xc, w), axis=-1)
+
+    def depth(self, x, position_x, weight):
+        """d(x) for stations ``x[P]`` from particle abscissae ``position_x[..., N]`` and weights
+        ``weight[..., N]`` (1 for active fluid, 0 otherwise); broadcasts over leading axes."""
+        w = self.width * self.dr
+        k = depth_kernel(x[..., None] - position_x, w)
+        num = self.dr * self.dr * jnp.sum(weight * k, axis=-1)
+        return num / self.normaliser(x).astype(num.dtype)
+
+    def level(self, x, position_x, weight):
+        d = self.depth(x, position_x, weight)
+        return d if self.bed is None else d + self.bed(x)
+
+
+def smooth_level(state, x, dr, x_range, width=2.0, bed=None):
+    """Differentiable water level at stations `x` from a `ParticleState` (see module doc)."""
+    gauge = LevelGauge(float(dr), tuple(float(v) for v in x_range), float(width), bed)
+    x = jnp.asarray(x, state.position.dtype)
+    wt = ((state.kind == Kind.FLUID) & state.active).astype(state.position.dtype)
+    return gauge.level(x, state.position[:, 0], wt)
+
+
+def gauge_for(scene, width=2.0, bed=None, x_range=None) -> LevelGauge:
+    """A `LevelGauge` for a scene: channel ends from the outer x extent of its solid polylines
+    (the tank's walls), unless `x_range` is given."""
+    if x_range is None:
+        pts = np.concatenate([np.asarray(p) for p in scene.geometry.polylines])
+        x_range = (float(pts[:, 0].min()), float(pts[:, 0].max()))
+    return LevelGauge(float(scene.config.dr), tuple(float(v) for v in x_range), float(width),
+                      bed)
+
+
+def make_solve(rtol: float, maxiter: int):
+    """The PCG of `_pressure.make_cg_solve` with a guarded warm start.
+
+    `lax.custom_linear_solve` calls the forward solve also for the tangent systems of forward
+    mode (`jax.jvp`, `jax.jacfwd`), whose right-hand side has another scale than the pressure;
+    started from the previous pressure, a zero tangent right-hand side (β before any particle
+    reaches the smooth ramp) then ran CG to `maxiter` towards a zero residual and produced
+    0/0 = NaN (measured). Here the warm start is used only when it beats zero
+    (‖b − A x0‖ < ‖b‖), which never changes a primal solve in practice and makes a zero
+    right-hand side cost no iteration. The adjoint solve starts from zero, as in `_pressure`.
+    """
+    from ._pressure import _pcg
+
+    def solve(system, b, x0):
+        dinv = 1.0 / lax.stop_gradient(system.diagonal())
+        x0 = lax.stop_gradient(x0)
+
+        def fwd(matvec, rhs):
+            r0 = rhs - matvec(x0)
+            start = jnp.where(jnp.sum(r0 * r0) < jnp.sum(rhs * rhs), x0, jnp.zeros_like(x0))
+            return _pcg(matvec, rhs, start, dinv, rtol, maxiter)
+
+        def adj(matvec, rhs):
+            return _pcg(matvec, rhs, jnp.zeros_like(rhs), dinv, rtol, maxiter)
+
+        return lax.custom_linear_solve(system.matvec, b, fwd, adj, symmetric=False, has_aux=True)
+
+    return solve
+
+
+# -- 2. differentiable rollout -----------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class RolloutInfo:
+    """Diagnostics of a rollout (per-step arrays have one entry per scheduled step).
+
+    Attributes:
+      code: `Code` bit mask OR-ed over all steps (0 = clean).
+      dt: the fixed step used (s).
+      dt_rule: the step's own CFL rule (10) after each step (s).
+      cg_iterations: forward CG iterations per step.
+      v_max: largest fluid speed after each step (m/s).
+      n_partial: fluid particles with a smooth surface weight strictly between 0 and 1.
+      n_flipped: fluid particles whose classification (weight < ½: free surface) changed
+        from the previous step.
+      time: simulated time at the end.
+    """
+
+    code: jax.Array
+    dt: jax.Array
+    dt_rule: jax.Array
+    cg_iterations: jax.Array
+    v_max: jax.Array
+    n_partial: jax.Array
+    n_flipped: jax.Array
+    time: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    RolloutInfo, data_fields=["code", "dt", "dt_rule", "cg_iterations", "v_max", "n_partial",
+                              "n_flipped", "time"], meta_fields=[])
+
+
+def schedule(t_start: float, times: Sequence[float], dt_max: float):
+    """Fixed-step schedule to the strictly increasing observation `times` (s).
+
+    Returns ``(dt[N], obs[N])``: the step lengths, and for each step the index of the time it
+    ends on (len(times) where it ends on none). Each interval is cut into ceil(Δ/dt_max) equal
+    steps, so every time is hit exactly; a time equal to `t_start` takes no step (its
+    observation is the start state).
+    """
+    times = np.asarray(times, float)
+    if np.any(np.diff(times) <= 0):
+        raise ValueError("observation times must be strictly increasing")
+    if not dt_max > 0:
+        raise ValueError(f"dt_max must be > 0, got {dt_max!r}")
+    dts, obs = [], []
+    t = float(t_start)
+    for k, tk in enumerate(times):
+        gap = tk - t
+        if gap < -1e-12 * max(1.0, abs(t)):
+            raise ValueError(f"observation time {tk} lies before the start time {t}")
+        if gap <= 1e-12 * max(1.0, abs(t)):
+            if dts:
+                raise ValueError(f"observation time {tk} repeats")
+            continue  # an observation of the start state
+        m = int(math.ceil(gap / dt_max - 1e-9))
+        dts.extend([gap / m] * m)
+        obs.extend([len(times)] * (m - 1) + [k])
+        t = float(tk)
+    return np.asarray(dts), np.asarray(obs, np.int32)
+
+
+class Rollout:
+    """A compiled-once differentiable forward run of a scene to observation points.
+
+    Args:
+      scene: a `Scene` (its state is the start; its config decides the static choices).
+      t_obs, x_obs: ``[M]`` observation points (s, m); `__call__` returns ``levels[M]``.
+      checkpoint: "none", "step" or "sqrt" (module docstring).
+      dt_max: longest fixed step (s); default: the scene's `SceneConfig.dt_max`, else
+        cfl·dr / (2 u_ref) (a front moving at 2 u_ref ≈ 2 sqrt(g H), the dam-break limit).
+      capacity_factor: head room of the neighbour, cell and pair tables over their initial
+        need (they are not grown during a rollout; an overflow raises in `check`).
+      segment_length: steps per checkpointed segment for "sqrt" (default ceil(sqrt(N))).
+      inner_checkpoint: for "sqrt", also checkpoint each step inside a segment (default).
+      level_width, bed, x_range: of the `LevelGauge`.
+      cg_rtol: override the scene's CG tolerance (the adjoint solve uses the same).
+    """
+
+    def __init__(self, scene, t_obs, x_obs, checkpoint: str = "none", dt_max=None,
+                 capacity_factor: float = 1.5, segment_length: Optional[int] = None,
+                 level_width: float = 2.0, bed=None, x_range=None, cg_rtol=None,
+                 params: Optional[Params] = None, inner_checkpoint: bool = True):
+        if checkpoint not in CHECKPOINTS:
+            raise ValueError(f"checkpoint = {checkpoint!r}; allowed: {', '.join(CHECKPOINTS)}")
+        config = scene.config
+        if cg_rtol is not None:
+            config = dataclasses.replace(config, cg_rtol=float(cg_rtol))
+        self.config, self.spec, self.checkpoint = config, scene.spec, checkpoint
+        p = scene.params if params is None else params
+        state = scene.state
+        self.dtype = config.jdtype
+        t_obs = np.asarray(t_obs, float).ravel()
+        x_obs = np.asarray(x_obs, float).ravel()
+        if t_obs.shape != x_obs.shape:
+            raise ValueError(f"t_obs and x_obs differ in shape: {t_obs.shape} vs {x_obs.shape}")
+        if dt_max is None:
+            dt_max = config.dt_max
+        if dt_max is None:
+            dt_max = float(p.cfl) * config.dr / (2.0 * float(p.u_ref))
+        self.dt_max = float(dt_max)
+        self.times = np.unique(t_obs)
+        self.slot = np.searchsorted(self.times, t_obs).astype(np.int32)
+        self.t_obs, self.x_obs = t_obs, x_obs
+        self.dts, self.obs = schedule(float(state.time), self.times, self.dt_max)
+        self.n_steps = len(self.dts)
+        if self.n_steps == 0:
+            raise ValueError("no steps to take: every observation time is the start time")
+        self.gauge = gauge_for(scene, level_width, bed, x_range)
+        kind = np.asarray(state.kind)
+        self.fluid_index = np.flatnonzero(kind == int(Kind.FLUID))
+        # tables with head room, never grown inside the rollout
+        probe = nb.allocate(self.spec, state.position)
+        k0, c0 = probe.idx.shape[1], probe.cell_list_capacity
+        self.nbrs = nb.allocate(self.spec, state.position,
+                                min_capacity=int(math.ceil(k0 * capacity_factor)),
+                                min_cell_capacity=int(math.ceil(c0 * capacity_factor)))
+        from ._simulate import count_pairs
+
+        h = float(p.h_over_dr) * config.dr
+        n_pair = count_pairs(np.asarray(self.nbrs.idx), np.asarray(state.position),
+                             K.SUPPORT * h)
+        self.pair_capacity = min(int(math.ceil(n_pair * capacity_factor)) + 2,
+                                 self.nbrs.idx.shape[1])
+        self.state = state
+        if segment_length is None:
+            segment_length = int(math.ceil(math.sqrt(self.n_steps)))
+        self.segment_length = max(1, min(int(segment_length), self.n_steps))
+        self.inner_checkpoint = bool(inner_checkpoint)
+        self._step = make_step(config, self.spec, self.pair_capacity,
+                               solve=make_solve(config.cg_rtol, config.cg_maxiter))
+        self._jitted = None
+
+    # -- the pure function -----------------------------------------------------------------
+    def levels(self, params: Params, state=None, nbrs=None):
+        """``(levels[M], RolloutInfo)``: pure, jit- and grad-able in `params`."""
+        state = self.state if state is None else state
+        nbrs = self.nbrs if nbrs is None else nbrs
+        dtype = state.position.dtype
+        step = self._step
+        fidx = jnp.asarray(self.fluid_index)
+        n_slots = len(self.times)
+        rho_lat = K.lattice_density(params.h_over_dr, params.rho0)
+        inf = jnp.asarray(jnp.inf, dtype)
+        fluid = state.kind == Kind.FLUID
+
+        def weights_of(st):
+            s = surface_weight(st.density, rho_lat, params, self.config.free_surface)
+            return s
+
+        def one(core, params, dt):
+            st, nl, code, surf = core
+            st = st.replace(dt=dt.astype(st.dt.dtype))
+            (new, nl, code), info = step((st, nl, code), params, inf)
+            s = weights_of(new)
+            live = fluid & new.active
+            partial = jnp.sum(live & (s > 0) & (s < 1)).astype(jnp.int32)
+            now = s < 0.5
+            flipped = jnp.sum(live & (now != surf)).astype(jnp.int32)
+            diag = (new.dt, info.cg_iterations, info.v_max, partial, flipped)
+            return (new, nl, code, now), diag
+
+        def snap(buf, core, k):
+            st = core[0]
+            x = st.position[fidx, 0]
+            w = st.active[fidx].astype(dtype)
+            bx, bw = buf
+            return (lax.dynamic_update_index_in_dim(bx, x, k, 0),
+                    lax.dynamic_update_index_in_dim(bw, w, k, 0))
+
+        zero_diag = (jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
+                     jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+        surf0 = weights_of(state) < 0.5
+        core0 = (state, nbrs, jnp.asarray(0, jnp.int32), surf0)
+        x0 = state.position[fidx, 0]
+        w0 = state.active[fidx].astype(dtype)
+        # slot n_slots is the scratch slot written by steps that reach no observation time
+        buf0 = (jnp.broadcast_to(x0, (n_slots + 1,) + x0.shape),
+                jnp.broadcast_to(w0, (n_slots + 1,) + w0.shape))
+        dts = jnp.asarray(self.dts, dtype)
+        obs = jnp.asarray(self.obs, jnp.int32)
+
+        if self.checkpoint in ("none", "step"):
+            advance = jax.checkpoint(one) if self.checkpoint == "step" else one
+
+            def body(carry, xs):
+                core, buf = carry
+                dt, k = xs
+                core, diag = advance(core, params, dt)
+                return (core, snap(buf, core, k)), diag
+
+            (core, buf), diag = lax.scan(body, (core0, buf0), (dts, obs))
+        else:
+            seg = self.segment_length
+            n_seg = int(math.ceil(self.n_steps / seg))
+            pad = n_seg * seg - self.n_steps
+            valid = jnp.concatenate([jnp.ones(self.n_steps, bool), jnp.zeros(pad, bool)])
+            dts_p = jnp.concatenate([dts, jnp.full((pad,), dts[-1], dtype)])
+            obs_p = jnp.concatenate([obs, jnp.full((pad,), n_slots, jnp.int32)])
+
+            advance = jax.checkpoint(one) if self.inner_checkpoint else one
+
+            def inner(carry, xs):
+                core, buf = carry
+                dt, k, ok = xs
+                core, diag = lax.cond(ok, lambda c: advance(c, params, dt),
+                                      lambda c: (c, zero_diag), core)
+                return (core, snap(buf, core, k)), diag
+
+            @jax.checkpoint
+            def segment(carry, xs):
+                return lax.scan(inner, carry, xs)
+
+            shaped = tuple(a.reshape((n_seg, seg)) for a in (dts_p, obs_p, valid))
+            (core, buf), diag = lax.scan(segment, (core0, buf0), shaped)
+            diag = tuple(d.reshape((-1,))[: self.n_steps] for d in diag)
+
+        bx, bw = buf
+        slot = jnp.asarray(self.slot)
+        xq = jnp.asarray(self.x_obs, dtype)
+        lv = self.gauge.level(xq, bx[slot], bw[slot])
+        st_end, _, code, _ = core
+        info = RolloutInfo(code, dts, diag[0], diag[1], diag[2], diag[3], diag[4], st_end.time)
+        return lv, info
+
+    __call__ = levels
+
+    # -- host-side helpers -----------------------------------------------------------------
+    def check(self, info: RolloutInfo, what: str = "rollout"):
+        """Raise `RolloutError` on any table overflow or fatal code; warn on CG limits and on
+        a fixed step above the CFL rule."""
+        code = int(info.code)
+        if code & _STOP:
+            hint = ("raise capacity_factor" if code & int(RECOVERABLE) else
+                    "lower dt_max or change the parameters")
+            raise RolloutError(code, f"{what}, {self.n_steps} fixed steps; {hint}")
+        if code & Code.CG_NOT_CONVERGED:
+            warnings.warn(f"{what}: {describe(Code.CG_NOT_CONVERGED)}", UserWarning,
+                          stacklevel=3)
+        ratio = float(np.max(np.asarray(info.dt) / np.asarray(info.dt_rule)))
+        if ratio > 1.05:
+            warnings.warn(f"{what}: the fixed step is {ratio:.2f}x the CFL rule (10) at its "
+                          "worst; lower dt_max", CFLWarning, stacklevel=3)
+        return info
+
+    def run(self, params: Params):
+        """Jitted forward run with `check`: ``(levels as numpy, RolloutInfo)``."""
+        if self._jitted is None:
+            self._jitted = jax.jit(lambda p, s, n: self.levels(p, s, n))
+        lv, info = self._jitted(params, self.state, self.nbrs)
+        self.check(info)
+        return np.asarray(lv), info
+
+
+def rollout(scene, params: Params, t_obs, x_obs, checkpoint: str = "none", **kwargs):
+    """Differentiable forward run: levels at the observation points ``(t_obs[M], x_obs[M])``.
+
+    Returns ``(levels[M], RolloutInfo)``. Traceable in `params` (use it inside `jax.grad`);
+    called with concrete values it also checks the result (`Rollout.check`: raises
+    `RolloutError` on any overflow or fatal code). Builds a `Rollout` each call (host work:
+    table allocation); for repeated calls build a `Rollout` once. Keyword arguments: those
+    of `Rollout`.
+    """
+    ro = Rollout(scene, t_obs, x_obs, checkpoint=checkpoint, params=params, **kwargs)
+    lv, info = ro.levels(params)
+    if not isinstance(info.code, jax.core.Tracer):
+        ro.check(info)
+    return lv, info
+
+
+# -- 3. calibration ----------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class _Transform:
+    lo: float
+    hi: float
+
+    def forward(self, theta):  # θ -> value
+        if math.isfinite(self.lo) and math.isfinite(self.hi):
+            return self.lo + (self.hi - self.lo) * jax.nn.sigmoid(theta)
+        if math.isfinite(self.lo):
+            return self.lo + jnp.exp(theta)
+        if math.isfinite(self.hi):
+            return self.hi - jnp.exp(theta)
+        return theta
+
+    def inverse(self, value):  # value -> θ
+        v = float(value)
+        if math.isfinite(self.lo) and math.isfinite(self.hi):
+            u = (v - self.lo) / (self.hi - self.lo)
+            if not 0.0 < u < 1.0:
+                raise ValueError(f"start value {v} outside the bounds ({self.lo}, {self.hi})")
+            return math.log(u / (1.0 - u))
+        if math.isfinite(self.lo):
+            if not v > self.lo:
+                raise ValueError(f"start value {v} not above the bound {self.lo}")
+            return math.log(v - self.lo)
+        if math.isfinite(self.hi):
+            if not v < self.hi:
+                raise ValueError(f"start value {v} not below the bound {self.hi}")
+            return math.log(self.hi - v)
+        return v
+
+
+@dataclasses.dataclass
+class CalibrationResult:
+    """Outcome of `calibrate`.
+
+    Attributes:
+      values: calibrated parameter values (the evaluated iterate with the lowest loss).
+      params: `Params` with those values.
+      loss_history: loss at each evaluated iterate (m²), iterate 0 = the start.
+      value_history: ``{name: [values at each iterate]}``.
+      grad_history: ``{name: [d loss / d value at each iterate]}`` (natural units).
+      gradients: d loss / d value at the returned values.
+      misfit_before, misfit_after: RMS level misfit (m) at the start and the returned values.
+      loss_before, loss_after: the corresponding losses (m²).
+      best_iteration: index of the returned iterate.
+      n_steps: time steps per rollout; wall_time: seconds for the whole loop.
+      levels_before, levels_after: simulated levels at the data points (m).
+      evaluations: rollouts (with gradient or Jacobian) the loop ran.
+    """
+
+    values: dict
+    params: Params
+    loss_history: np.ndarray
+    value_history: dict
+    grad_history: dict
+    gradients: dict
+    misfit_before: float
+    misfit_after: float
+    loss_before: float
+    loss_after: float
+    best_iteration: int
+    n_steps: int
+    wall_time: float
+    levels_before: np.ndarray
+    levels_after: np.ndarray
+    evaluations: int = 0
+
+
+def as_points(data):
+    """``(t[M], x[M], level[M])`` from a dict with keys t, x, level, a 3-tuple, or an [M, 3]
+    array."""
+    if isinstance(data, dict):
+        t, x, y = data["t"], data["x"], data["level"]
+    elif isinstance(data, np.ndarray) and data.ndim == 2:
+        t, x, y = data[:, 0], data[:, 1], data[:, 2]
+    else:
+        t, x, y = data
+    t, x, y = (np.asarray(v, float).ravel() for v in (t, x, y))
+    if not (t.shape == x.shape == y.shape) or t.size == 0:
+        raise ValueError("data must hold three equally long, non-empty arrays (t, x, level)")
+    return t, x, y
+
+
+class Objective:
+    """The calibration loss of a scene against measured levels, compiled once.
+
+    L(θ) = (1/Σw) Σ_p w_p (level(x_p, t_p; v(θ)) − y_p)², v(θ) the transformed parameters
+    (module docstring). `evaluate` gives the loss and its gradient in natural units;
+    `calibrate` runs the optax loop. Building one `Objective` and using it for a landscape
+    and a calibration compiles the rollout and its gradient once.
+
+    Args: as `calibrate`.
+    """
+
+    def __init__(self, scene_or_case, data, params0: Optional[Params] = None,
+                 parameters: Sequence[str] = ("beta", "mu"), bounds: Optional[dict] = None,
+                 checkpoint: str = "sqrt", weights=None, rollout_kwargs: Optional[dict] = None):
+        scene = _resolve(scene_or_case)
+        params0 = scene.params if params0 is None else params0
+        parameters = tuple(parameters)
+        fields = [f.name for f in dataclasses.fields(Params)]
+        if not parameters:
+            raise ValueError("no parameters to calibrate")
+        for name in parameters:
+            if name not in fields:
+                raise ValueError(f"unknown parameter {name!r}; Params fields: "
+                                 f"{', '.join(fields)}")
+        if "beta" in parameters and scene.config.free_surface == "hard":
+            raise ValueError("cannot calibrate beta with the hard free-surface rule (11): "
+                             "d(loss)/d(beta) is zero almost everywhere; use "
+                             "SceneConfig(free_surface='smooth')")
+        bnds = dict(DEFAULT_BOUNDS)
+        bnds.update(bounds or {})
+        self.transforms = {n: _Transform(*map(float, bnds.get(n, (-math.inf, math.inf))))
+                           for n in parameters}
+        self.t, self.x, self.y = as_points(data)
+        self.weights = None if weights is None else np.asarray(weights, float).ravel()
+        self.scene, self.params0, self.parameters = scene, params0, parameters
+        self.rollout = Rollout(scene, self.t, self.x, checkpoint=checkpoint, params=params0,
+                               **(rollout_kwargs or {}))
+        ro, dtype = self.rollout, self.rollout.dtype
+        y = jnp.asarray(self.y, dtype)
+        wt = jnp.ones_like(y) if weights is None else jnp.asarray(self.weights, dtype)
+
+        def value(theta, state, nbrs):
+            lv, info = ro.levels(self.params(theta=theta), state, nbrs)
+            return jnp.sum(wt * (lv - y) ** 2) / jnp.sum(wt), (lv, info)
+
+        self._vg = jax.jit(jax.value_and_grad(value, has_aux=True))
+        root_w = jnp.sqrt(wt / jnp.sum(wt))
+
+        def residuals(theta, state, nbrs):
+            lv, info = ro.levels(self.params(theta=theta), state, nbrs)
+            r = root_w * (lv - y)  # loss = Σ r²
+            return r, (r, lv, info)
+
+        def jacobian(theta, state, nbrs):
+            # forward mode, one tangent per parameter (vmapped): memory independent of the
+            # number of steps. Under vmap the primal outputs come back batched (identical
+            # copies); keep the first, OR the codes.
+            names = self.parameters
+            basis = [{m: jnp.asarray(float(m == n), dtype) for m in names} for n in names]
+            tangents = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *basis)
+
+            def one(tangent):
+                _, dr, aux = jax.jvp(lambda th: residuals(th, state, nbrs), (theta,),
+                                     (tangent,), has_aux=True)
+                return dr, aux
+
+            dr, (r, lv, info) = jax.vmap(one)(tangents)
+            code = jax.lax.reduce(info.code, jnp.asarray(0, info.code.dtype), jax.lax.bitwise_or,
+                                  (0,))
+            info = jax.tree_util.tree_map(lambda v: v[0], info)
+            info = dataclasses.replace(info, code=code)
+            return {n: dr[i] for i, n in enumerate(names)}, (r[0], lv[0], info)
+
+        self._jac = jax.jit(jacobian)
+
+    # -- parameter maps --------------------------------------------------------------------
+    def theta(self, values: dict) -> dict:
+        """Unconstrained θ of parameter values (missing names: the start values)."""
+        v = {n: values.get(n, getattr(self.params0, n)) for n in self.parameters}
+        return {n: jnp.asarray(self.transforms[n].inverse(v[n]), self.rollout.dtype)
+                for n in self.parameters}
+
+    def values(self, theta: dict) -> dict:
+        return {n: float(self.transforms[n].forward(theta[n])) for n in self.parameters}
+
+    def params(self, values: Optional[dict] = None, theta: Optional[dict] = None) -> Params:
+        """`Params` at natural `values` (floats) or at unconstrained `theta` (traceable)."""
+        dtype = self.rollout.dtype
+        if theta is not None:
+            return self.params0.replace(**{n: self.transforms[n].forward(theta[n]).astype(dtype)
+                                           for n in self.parameters})
+        return self.params0.replace(**{n: jnp.asarray(v, dtype) for n, v in values.items()})
+
+    # -- evaluation ------------------------------------------------------------------------
+    def evaluate_theta(self, theta: dict, what: str = "objective"):
+        """``(loss, dL/dθ, levels, info)`` at θ, with the rollout checked."""
+        (loss, (lv, info)), g = self._vg(theta, self.rollout.state, self.rollout.nbrs)
+        self.rollout.check(info, what)
+        return float(loss), {n: float(g[n]) for n in self.parameters}, np.asarray(lv), info
+
+    def evaluate(self, values: Optional[dict] = None):
+        """``(loss, {name: dL/dvalue}, levels, info)`` at natural parameter values."""
+        theta = self.theta(values or {})
+        loss, g, lv, info = self.evaluate_theta(theta)
+        return loss, self._natural(theta, g), lv, info
+
+    def residual_jacobian(self, theta: dict, what: str = "objective"):
+        """``(loss, r[M], J{name: [M]}, levels, info)``: weighted residuals r (loss = Σ r²) and
+        their Jacobian in θ by forward mode (one tangent per parameter)."""
+        jac, (r, lv, info) = self._jac(theta, self.rollout.state, self.rollout.nbrs)
+        self.rollout.check(info, what)
+        r = np.asarray(r)
+        return (float(np.sum(r * r)), r, {n: np.asarray(jac[n]) for n in self.parameters},
+                np.asarray(lv), info)
+
+    def _natural(self, theta, g):
+        # chain rule: dL/dv = (dL/dθ) / (dv/dθ)
+        return {n: g[n] / float(jax.grad(self.transforms[n].forward)(theta[n]))
+                for n in self.parameters}
+
+    # -- optimisation ----------------------------------------------------------------------
+    def calibrate(self, optimizer=None, steps: int = 40, progress: bool | Callable = True,
+                  learning_rate: float = 0.1, start: Optional[dict] = None
+                  ) -> CalibrationResult:
+        """The optax loop of `calibrate` on this objective (start: the params0 values unless
+        `start` overrides some)."""
+        import optax
+
+        if isinstance(optimizer, str):
+            if optimizer not in ("gauss-newton", "levenberg-marquardt"):
+                raise ValueError(f"optimizer = {optimizer!r}: an optax GradientTransformation "
+                                 "or 'gauss-newton'")
+            return self._gauss_newton(steps, progress, start)
+        parameters = self.parameters
+        opt = optax.adam(learning_rate) if optimizer is None else optimizer
+        theta = self.theta(dict(start or {}))
+        opt_state = opt.init(theta)
+        hist_loss, levels = [], []
+        hist_val = {n: [] for n in parameters}
+        hist_grad = {n: [] for n in parameters}
+        t0 = _time.perf_counter()
+        for it in range(steps + 1):
+            loss, g_theta, lv, _ = self.evaluate_theta(theta, f"calibration iterate {it}")
+            vals = self.values(theta)
+            grads = self._natural(theta, g_theta)
+            hist_loss.append(loss)
+            levels.append(lv)
+            for n in parameters:
+                hist_val[n].append(vals[n])
+                hist_grad[n].append(grads[n])
+            if callable(progress):
+                progress(it, loss, vals, grads)
+            elif progress:
+                shown = ", ".join(f"{n} = {vals[n]:.6g}" for n in parameters)
+                print(f"[calibrate] iterate {it:3d}: loss = {loss:.6e} m², RMS misfit = "
+                      f"{math.sqrt(loss) * 1e3:.3f} mm; {shown} "
+                      f"({_time.perf_counter() - t0:.0f} s)", flush=True)
+            if it == steps:
+                break
+            if not all(math.isfinite(g_theta[n]) for n in parameters):
+                raise FloatingPointError(f"non-finite gradient at iterate {it}: {grads}")
+            g = {n: jnp.asarray(g_theta[n], self.rollout.dtype) for n in parameters}
+            updates, opt_state = opt.update(g, opt_state, theta)
+            theta = optax.apply_updates(theta, updates)
+        best = int(np.argmin(hist_loss))
+        values = {n: hist_val[n][best] for n in parameters}
+        return CalibrationResult(
+            values=values, params=self.params(values), loss_history=np.asarray(hist_loss),
+            value_history={n: np.asarray(v) for n, v in hist_val.items()},
+            grad_history={n: np.asarray(v) for n, v in hist_grad.items()},
+            gradients={n: hist_grad[n][best] for n in parameters},
+            misfit_before=math.sqrt(hist_loss[0]), misfit_after=math.sqrt(hist_loss[best]),
+            loss_before=hist_loss[0], loss_after=hist_loss[best], best_iteration=best,
+            n_steps=self.rollout.n_steps, wall_time=_time.perf_counter() - t0,
+            levels_before=levels[0], levels_after=levels[best],
+            evaluations=len(hist_loss))
+
+    def _gauss_newton(self, steps, progress, start, lam=1e-2, max_step=1.5, xtol=1e-7):
+        """Levenberg-Marquardt on the residuals with forward-mode Jacobians.
+
+        Each evaluation is one forward run with P tangents. A trial step
+        δ = −(JᵀJ + λ diag JᵀJ)⁻¹ Jᵀr (|δ| capped at `max_step` in θ) is accepted if it
+        lowers the loss (λ /= 3), else rejected (λ *= 4). Stops after `steps` evaluations,
+        when an accepted step is below `xtol` in every θ, or when λ exceeds 1e8.
+        """
+        parameters = self.parameters
+        theta = self.theta(dict(start or {}))
+        hist_loss, levels = [], []
+        hist_val = {n: [] for n in parameters}
+        hist_grad = {n: [] for n in parameters}
+        t0 = _time.perf_counter()
+
+        def record(theta, loss, r, jac, lv, it, tag):
+            g_theta = {n: 2.0 * float(np.dot(jac[n], r)) for n in parameters}
+            vals, grads = self.values(theta), self._natural(theta, g_theta)
+            hist_loss.append(loss)
+            levels.append(lv)
+            for n in parameters:
+                hist_val[n].append(vals[n])
+                hist_grad[n].append(grads[n])
+            if callable(progress):
+                progress(it, loss, vals, grads)
+            elif progress:
+                shown = ", ".join(f"{n} = {vals[n]:.6g}" for n in parameters)
+                print(f"[calibrate] evaluation {it:3d} ({tag}): loss = {loss:.6e} m², RMS "
+                      f"misfit = {math.sqrt(loss) * 1e3:.3f} mm; {shown} "
+                      f"({_time.perf_counter() - t0:.0f} s)", flush=True)
+
+        loss, r, jac, lv, _ = self.residual_jacobian(theta, "calibration start")
+        record(theta, loss, r, jac, lv, 0, "start")
+        evaluations = 1
+        while evaluations <= steps:
+            jm = np.stack([jac[n] for n in parameters], axis=1)
+            a = jm.T @ jm
+            g = jm.T @ r
+            d = np.diag(a).copy()
+            d[d <= 0] = 1.0
+            delta = np.linalg.solve(a + lam * np.diag(d), -g)
+            size = float(np.max(np.abs(delta)))
+            if size > max_step:
+                delta *= max_step / size
+            trial = {n: theta[n] + delta[i] for i, n in enumerate(parameters)}
+            loss_t, r_t, jac_t, lv_t, _ = self.residual_jacobian(
+                trial, f"calibration evaluation {evaluations}")
+            evaluations += 1
+            if loss_t < loss:
+                theta, loss, r, jac = trial, loss_t, r_t, jac_t
+                lam = max(lam / 3.0, 1e-9)
+                record(theta, loss, r, jac, lv_t, evaluations - 1, f"accepted, lambda {lam:.1e}")
+                if float(np.max(np.abs(delta))) < xtol:
+                    break
+            else:
+                lam *= 4.0
+                if progress and not callable(progress):
+                    print(f"[calibrate] evaluation {evaluations - 1:3d} (rejected): loss = "
+                          f"{loss_t:.6e} m²; lambda -> {lam:.1e}", flush=True)
+                if lam > 1e8:
+                    break
+        best = int(np.argmin(hist_loss))
+        values = {n: hist_val[n][best] for n in parameters}
+        return CalibrationResult(
+            values=values, params=self.params(values), loss_history=np.asarray(hist_loss),
+            value_history={n: np.asarray(v) for n, v in hist_val.items()},
+            grad_history={n: np.asarray(v) for n, v in hist_grad.items()},
+            gradients={n: hist_grad[n][best] for n in parameters},
+            misfit_before=math.sqrt(hist_loss[0]), misfit_after=math.sqrt(hist_loss[best]),
+            loss_before=hist_loss[0], loss_after=hist_loss[best], best_iteration=best,
+            n_steps=self.rollout.n_steps, wall_time=_time.perf_counter() - t0,
+            levels_before=levels[0], levels_after=levels[best], evaluations=evaluations)
+
+
+def calibrate(scene_or_case, data, params0: Optional[Params] = None,
+              parameters: Sequence[str] = ("beta", "mu"), optimizer=None, steps: int = 40,
+              bounds: Optional[dict] = None, checkpoint: str = "sqrt", weights=None,
+              progress: bool | Callable = True, rollout_kwargs: Optional[dict] = None,
+              learning_rate: float = 0.1) -> CalibrationResult:
+    """Calibrate `parameters` of `Params` by gradient against measured levels.
+
+    Args:
+      scene_or_case: a `Scene`, or a case name ("spheric_test5").
+      data: measured points ``(t[M] s, x[M] m, level[M] m)`` (see `as_points`).
+      params0: start values (default: the scene's params). The scene must use the smooth
+        surface rule if "beta" is calibrated: with the hard rule (11) d(loss)/dβ = 0 almost
+        everywhere, and this raises ValueError.
+      parameters: names of `Params` fields to calibrate.
+      optimizer: an optax GradientTransformation (default ``optax.adam(learning_rate)``),
+        acting on the unconstrained θ of the module docstring.
+      steps: optimizer updates (the loop evaluates steps + 1 iterates).
+      bounds: ``{name: (lo, hi)}`` overriding `DEFAULT_BOUNDS` (β ∈ (0.8, 0.99), μ > 0);
+        other parameters default to (−inf, inf).
+      checkpoint: rollout checkpointing policy ("none", "step", "sqrt").
+      weights: optional per-point weights w_p of the loss.
+      progress: print a line per iterate (True), stay quiet (False), or a callable
+        ``progress(iteration, loss, values, grads)``.
+      rollout_kwargs: passed to `Rollout` (dt_max, capacity_factor, level_width, bed, ...).
+
+    Returns a `CalibrationResult` holding the evaluated iterate with the lowest loss. The
+    loss is the mean squared level misfit (m²) at the data points, the misfit its root (m);
+    a rollout that overflows a table or fails raises `RolloutError`.
+    """
+    obj = Objective(scene_or_case, data, params0, parameters, bounds, checkpoint, weights,
+                    rollout_kwargs)
+    return obj.calibrate(optimizer, steps, progress, learning_rate)
+
+
+# -- SPHERIC Test 5 (Janosi et al. 2004), wet-bed dam break --------------------------------------
+
+SPHERIC5 = dict(h0=0.15, gate=0.38, tailwater=0.038, downstream=1.5, wall_height=0.3)
+SPHERIC5_FILE = "spheric_test5_janosi_2004_d38_profiles.csv"
+
+
+def spheric_test5(dr=0.0095, params=None, geometry=None, **config_kw):
+    """Wet-bed dam break of SPHERIC Test 5 (Janosi et al. 2004, d = 38 mm).
+
+    A reservoir h0 = 0.15 m deep between the back wall (x = 0) and the gate (x = 0.38 m), a
+    tailwater 0.038 m deep downstream, a closed tank `downstream` metres past the gate
+    (1.5 m: the bore reaches about 1.0 m by t = 0.6 s, so the end wall is never felt). The
+    gate is removed at t = 0 (the experiment lifts it in a finite time; not modelled). The
+    fluid fills one lattice of spacing dr, so the depths are whole numbers of rows: with the
+    default dr = 9.5 mm the tailwater is exactly 4 rows (38 mm), the gate exactly 40 columns,
+    and the reservoir 16 rows (152 mm, +1.3 %); the depths used are in `scene.info`.
+    """
+    from ._scenes import Scene, neighbor_spec
+
+    g = dict(SPHERIC5, **(geometry or {}))
+    config = SceneConfig(dr=dr, **config_kw)
+    if params is None:
+        params = Params.create(u_ref=math.sqrt(9.81 * g["h0"]))
+    params = params.astype(config.jdtype)
+    length = g["gate"] + g["downstream"]
+    poly = geo.tank(length, g["wall_height"], dr)
+    ny_res = int(round(g["h0"] / dr))
+    ny_tail = int(round(g["tailwater"] / dr))
+    nx_res = int(round(g["gate"] / dr))
+    lattice = geo.lattice_block(0.0, length, 0.0, max(ny_res, ny_tail) * dr, dr)
+    lattice = lattice[(lattice[:, 1] < ny_tail * dr) | (lattice[:, 0] < nx_res * dr)]
+    geom = geo.build([poly], geo.clear_of_walls(lattice, [poly], dr), dr)
+    spec = neighbor_spec(geom, params, config, headroom=0.5 * g["h0"])
+    info = dict(case="spheric_test5", geometry=g, reservoir_depth=ny_res * dr,
+                tailwater_depth=ny_tail * dr, gate_x=nx_res * dr)
+    return Scene(config, spec, geom, params, initial_state(geom, params, config), info=info)
+
+
+def overturned(x):
+    """Mask of the points of a digitised profile polyline that lie in an x-range the polyline
+    covers more than once (an overturning front or jet)."""
+    x = np.asarray(x, float)
+    lo, hi = np.minimum(x[:-1], x[1:]), np.maximum(x[:-1], x[1:])
+    cover = np.array([np.sum((lo <= xi) & (xi <= hi)) for xi in x])
+    # an interior point of a single-valued polyline lies on two segments (its own joints)
+    ends = np.zeros(len(x), bool)
+    ends[[0, -1]] = True
+    return cover > np.where(ends, 1, 2)
+
+
+def spheric_test5_data(snapshots=None, drop_overturned=True):
+    """The measured SPHERIC Test 5 profiles as points ``dict(t, x, level, k)`` in s and m.
+
+    Points in overturned parts of a profile (`overturned`) are dropped by default: the
+    smooth level is a depth (area per length), not an upper surface.
+    """
+    from ._data import read_csv
+
+    d = read_csv(SPHERIC5_FILE, required=("k", "t_s", "x_cm", "y_cm"))
+    keep = np.ones(len(d["k"]), bool)
+    if drop_overturned:
+        for k in np.unique(d["k"]):
+            m = np.flatnonzero(d["k"] == k)
+            keep[m] &= ~overturned(d["x_cm"][m])
+    if snapshots is not None:
+        keep &= np.isin(d["k"], np.asarray(snapshots))
+    return dict(t=d["t_s"][keep], x=d["x_cm"][keep] / 100.0, level=d["y_cm"][keep] / 100.0,
+                k=d["k"][keep].astype(int))
+
+
+_CASES = {"spheric_test5": spheric_test5}
+
+
+def _resolve(scene_or_case):
+    if isinstance(scene_or_case, str):
+        if scene_or_case not in _CASES:
+            raise ValueError(f"unknown case {scene_or_case!r}; known: {', '.join(_CASES)}")
+        return _CASES[scene_or_case]()
+    return scene_or_case

@@ -1,0 +1,257 @@
+"""Gradient calibration of β and μ (issue 4): smooth level, differentiable rollout, gradients
+against central differences, checkpointing policies, a twin experiment, the tutorial notebook,
+and (slow) the SPHERIC Test 5 calibration.
+
+The default tests share one small column collapse (a = 0.05 m, a/dr = 7: 98 fluid and 302
+particles in all, 183 fixed steps to t = 0.1 s) and compile its rollout once per use.
+The twin experiment uses μ = 0.1 Pa·s, not water's 1e-3: see `test_twin_experiment`.
+"""
+
+import json
+import math
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jisph
+from jisph import _calibrate as C
+from jisph import _geometry as geo
+
+A = 0.05
+DR = A / 7
+T_OBS = (0.1 / 3, 0.2 / 3, 0.1)
+# cg_rtol 1e-10 so that the finite differences resolve the gradient (not the CG tolerance)
+KW = {"dt_max": 5.5e-4, "level_width": 2.0, "cg_rtol": 1e-10}
+BETA_TRUE, MU_TRUE = 0.94, 0.1
+BETA0, MU0 = 0.86, 10 * MU_TRUE
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+class _Particles:
+    def __init__(self, position):
+        self.position = jnp.asarray(position)
+        self.kind = jnp.zeros(len(position), jnp.int32)
+        self.active = jnp.ones(len(position), bool)
+
+
+# -- smooth level -----------------------------------------------------------------------------
+
+def test_smooth_level_is_exact_on_a_flat_layer():
+    dr, length, depth = 0.01, 0.5, 0.1
+    x = np.linspace(0.0, length, 501)  # end walls included
+    layer = _Particles(geo.lattice_block(0.0, length, 0.0, depth, dr))
+    for w in (1.0, 1.2, 2.0):
+        lv = np.asarray(C.smooth_level(layer, x, dr, (0.0, length), width=w))
+        assert np.max(np.abs(lv - depth)) < 1e-12, w
+    # off the columns: exact in the interior for integer w/dr (partition of unity), not for 1.2
+    pts = geo.lattice_block(0.0, length, 0.0, depth, dr)
+    pts = pts[pts[:, 0] + 0.3 * dr < length] + np.array([0.3 * dr, 0.0])
+    inner = (x > 0.1) & (x < 0.4)
+    errs = {}
+    for w in (1.0, 1.2, 2.0):
+        lv = np.asarray(C.smooth_level(_Particles(pts), x, dr, (0.0, length), width=w))
+        errs[w] = float(np.max(np.abs(lv[inner] - depth)) / depth)
+    assert errs[1.0] < 1e-12 and errs[2.0] < 1e-12
+    assert 1e-3 < errs[1.2] < 5e-3  # documented: 0.26 %
+
+
+def test_smooth_level_gradient_is_finite_at_coincident_points():
+    def lv(px):
+        return C.LevelGauge(0.01, (0.0, 1.0)).level(jnp.asarray([0.5, 0.52]), px,
+                                                    jnp.ones_like(px)).sum()
+
+    g = jax.grad(lv)(jnp.asarray([0.5, 0.52, 0.51]))  # stations exactly on particles
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_schedule_lands_on_the_observation_times():
+    dts, obs = C.schedule(0.0, [0.0, 0.01, 0.025], 0.004)
+    assert len(dts) == 3 + 4 and np.all(dts <= 0.004 + 1e-15)
+    assert np.cumsum(dts)[2] == pytest.approx(0.01, abs=1e-15)
+    assert np.sum(dts) == pytest.approx(0.025, abs=1e-15)
+    assert obs.tolist() == [3, 3, 1, 3, 3, 3, 2]  # t = 0 is the start state: no step
+    with pytest.raises(ValueError, match="increasing"):
+        C.schedule(0.0, [0.01, 0.01], 0.004)
+
+
+def test_overturned_parts_of_a_profile_are_masked():
+    x = np.array([0.0, 1.0, 2.0, 3.0, 2.5, 2.2, 2.8, 4.0, 5.0])
+    m = C.overturned(x)
+    assert m.tolist() == [False, False, False, True, True, True, True, False, False]
+    assert not C.overturned(np.arange(6.0)).any()
+    d = C.spheric_test5_data()
+    assert len(d["t"]) == 401 and set(d["k"]) == set(range(1, 9))  # 97 of 498 dropped
+
+
+def test_hard_rule_refuses_beta():
+    scene = jisph.column_collapse(a=A, dr=DR, tank_length=4 * A, free_surface="hard")
+    with pytest.raises(ValueError, match="zero almost everywhere"):
+        C.Objective(scene, ([0.05], [0.1], [0.05]), parameters=("beta", "mu"))
+
+
+def test_rollout_raises_on_overflow():
+    """Tables are not grown inside a differentiable rollout: an overflow must raise."""
+    scene = jisph.column_collapse(a=0.03, dr=0.01, tank_length=0.12)
+    with pytest.raises(C.RolloutError, match="PAIR_OVERFLOW"):
+        C.rollout(scene, scene.params, [0.004], [0.02], dt_max=1e-3, capacity_factor=0.5)
+
+
+# -- the shared small column collapse ---------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def twin():
+    scene = jisph.column_collapse(a=A, dr=DR, tank_length=4 * A)
+    truth = scene.params.replace(beta=jnp.asarray(BETA_TRUE), mu=jnp.asarray(MU_TRUE))
+    x = np.arange(0.5 * DR, 4 * A, 2 * DR)
+    t = np.repeat(T_OBS, len(x))
+    xx = np.tile(x, len(T_OBS))
+    ro = C.Rollout(scene, t, xx, checkpoint="none", params=truth, **KW)
+    y, _ = ro.run(truth)
+    start = truth.replace(beta=jnp.asarray(BETA0), mu=jnp.asarray(MU0))
+    objectives = {}
+
+    def objective(checkpoint):
+        if checkpoint not in objectives:
+            objectives[checkpoint] = C.Objective(scene, (t, xx, y), start, ("beta", "mu"),
+                                                 checkpoint=checkpoint, rollout_kwargs=KW)
+        return objectives[checkpoint]
+
+    def loss(beta, mu):
+        lv, _ = ro.run(start.replace(beta=jnp.asarray(beta), mu=jnp.asarray(mu)))
+        return float(np.mean((lv - y) ** 2))
+
+    return {"scene": scene, "ro": ro, "y": y, "objective": objective, "loss": loss,
+            "evaluated": {}}
+
+
+def _evaluate(twin, checkpoint):
+    if checkpoint not in twin["evaluated"]:
+        twin["evaluated"][checkpoint] = twin["objective"](checkpoint).evaluate()
+    return twin["evaluated"][checkpoint]
+
+
+def test_gradients_match_central_differences(twin):
+    obj = twin["objective"]("none")
+    assert obj.rollout.n_steps >= 50
+    loss, grad, _, info = _evaluate(twin, "none")
+    assert loss == pytest.approx(twin["loss"](BETA0, MU0), rel=1e-12)  # the same function
+    # particles cross the free-surface threshold during the rollout: measured, not assumed
+    n_partial, n_flipped = np.asarray(info.n_partial), np.asarray(info.n_flipped)
+    print({"steps": obj.rollout.n_steps, "steps with 0 < s < 1": int(np.sum(n_partial > 0)),
+           "particle-steps with 0 < s < 1": int(np.sum(n_partial)),
+           "classification changes": int(np.sum(n_flipped))})
+    assert int(np.sum(n_partial)) > 0 and int(np.sum(n_flipped)) > 0
+    f = twin["loss"]
+    fd = {}
+    for hb in (1e-5, 5e-6):
+        fd[("beta", hb)] = (f(BETA0 + hb, MU0) - f(BETA0 - hb, MU0)) / (2 * hb)
+    for hm in (1e-4, 5e-5):
+        fd[("mu", hm)] = (f(BETA0, MU0 * (1 + hm)) - f(BETA0, MU0 * (1 - hm))) / (2 * hm * MU0)
+    print({"grad": grad, "fd": {f"{k[0]} h={k[1]}": v for k, v in fd.items()}})
+    for (name, h), value in fd.items():
+        assert abs(value) > 0.0
+        assert grad[name] == pytest.approx(value, rel=1e-3), (name, h)
+    # the differences themselves are converged in h (so the comparison means something)
+    assert fd[("beta", 1e-5)] == pytest.approx(fd[("beta", 5e-6)], rel=1e-4)
+    assert fd[("mu", 1e-4)] == pytest.approx(fd[("mu", 5e-5)], rel=1e-6)
+
+
+@pytest.mark.parametrize("checkpoint", ["step", "sqrt"])
+def test_checkpoint_policies_give_the_same_gradient(twin, checkpoint):
+    ref_loss, ref, _, _ = _evaluate(twin, "none")
+    obj = twin["objective"](checkpoint)
+    if checkpoint == "sqrt":  # the last segment is padded with no-op steps
+        ro = obj.rollout
+        assert math.ceil(ro.n_steps / ro.segment_length) * ro.segment_length > ro.n_steps
+    loss, grad, _, info = _evaluate(twin, checkpoint)
+    print({checkpoint: {n: abs(grad[n] / ref[n] - 1) for n in grad},
+           "loss": abs(loss / ref_loss - 1)})
+    assert int(info.code) == 0
+    assert loss == pytest.approx(ref_loss, rel=1e-10)
+    for name in ("beta", "mu"):
+        assert grad[name] == pytest.approx(ref[name], rel=1e-10), name
+
+
+def test_twin_experiment(twin):
+    """β = 0.94 and μ = 0.1 Pa·s from β = 0.86 and μ = 1 Pa·s (ten times off).
+
+    μ = 0.1 Pa·s because at water's 1e-3 Pa·s this collapse hardly feels viscosity (measured
+    in `benchmarks/results/identifiability.json`). Levenberg-Marquardt on forward-mode
+    Jacobians; the default Adam loop reaches the same point far more slowly (measured there).
+    """
+    obj = twin["objective"]("none")
+    res = obj.calibrate("gauss-newton", steps=12, progress=False)
+    print(res.values, res.evaluations, res.misfit_before, res.misfit_after)
+    assert abs(res.values["beta"] - BETA_TRUE) < 0.005
+    assert abs(res.values["mu"] / MU_TRUE - 1.0) < 0.10
+    assert res.misfit_after < 0.01 * res.misfit_before
+
+
+def test_adam_loop_reports_history(twin):
+    obj = twin["objective"]("none")
+    seen = []
+    res = obj.calibrate(steps=2, progress=lambda it, loss, v, g: seen.append(it))
+    assert seen == [0, 1, 2]
+    assert res.loss_history.shape == (3,) and res.value_history["beta"].shape == (3,)
+    assert res.value_history["beta"][0] == pytest.approx(BETA0)
+    assert res.grad_history["mu"][0] == pytest.approx(_evaluate(twin, "none")[1]["mu"],
+                                                      rel=1e-10)
+    assert res.loss_history[-1] < res.loss_history[0]  # Adam moved downhill
+    assert 0.8 < res.values["beta"] < 0.99 and res.values["mu"] > 0
+
+
+# -- the tutorial notebook --------------------------------------------------------------------
+
+def test_notebook_executes(tmp_path, monkeypatch):
+    """Run the code cells of notebooks/calibrate_beta.ipynb at its small size (no Jupyter)."""
+    nb = json.loads((ROOT / "notebooks" / "calibrate_beta.ipynb").read_text())
+    cells = ["".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "code"]
+    assert cells
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    monkeypatch.setenv("JISPH_NOTEBOOK_SMALL", "1")
+    monkeypatch.chdir(tmp_path)
+    ns = {"__name__": "__notebook__"}
+    for k, src in enumerate(cells):
+        code = "\n".join(line for line in src.splitlines() if not line.lstrip().startswith("%"))
+        exec(compile(code, f"calibrate_beta.ipynb cell {k}", "exec"), ns)  # noqa: S102
+    plt.close("all")
+    res = ns["result"]
+    assert res.misfit_after < res.misfit_before
+    assert abs(res.values["beta"] - ns["BETA_TRUE"]) < abs(ns["BETA_START"] - ns["BETA_TRUE"])
+
+
+# -- slow ------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_hard_rule_gradient_is_zero():
+    """With the hard rule (11) d(loss)/dβ is exactly zero (while d/dμ is not)."""
+    scene = jisph.column_collapse(a=A, dr=DR, tank_length=4 * A, free_surface="hard")
+    x = np.arange(0.5 * DR, 4 * A, 2 * DR)
+    ro = C.Rollout(scene, np.full(len(x), 0.05), x, dt_max=5.5e-4)
+    y = jnp.asarray(np.asarray(ro.run(scene.params)[0]) * 0.9)
+
+    def loss(beta, mu):
+        lv, _ = ro.levels(scene.params.replace(beta=beta, mu=mu))
+        return jnp.mean((lv - y) ** 2)
+
+    gb, gm = jax.jit(jax.grad(loss, argnums=(0, 1)))(scene.params.beta, scene.params.mu)
+    assert float(gb) == 0.0 and float(gm) != 0.0
+
+
+@pytest.mark.slow
+def test_spheric_test5_calibration(tmp_path):
+    """Fit β, μ on snapshots 1-4 of SPHERIC Test 5; the held-out snapshots 5-8 must not get
+    worse (about half an hour on the 2-core CPU machine)."""
+    from benchmarks.calibrate_spheric import run
+
+    s = run(out=tmp_path, plot=False)
+    assert s["misfit_fit_m"]["after"] < s["misfit_fit_m"]["before"]
+    assert s["misfit_held_out_m"]["after"] <= s["misfit_held_out_m"]["before"]
+
