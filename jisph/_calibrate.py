@@ -75,6 +75,18 @@ Three layers, each usable on its own:
    (measured on the twin experiment of the tests: 8 evaluations to round-off, where Adam at
    lr = 0.1 is not within the tolerance after 40; benchmarks/results/identifiability.json).
 
+Limits (measured). The gradients are exact for the discrete model (central differences agree
+to 1e-7 on the 183-step collapse of the tests), but the loss can be rough on small scales:
+on a finer collapse (a/dr = 10, 321 steps) at β = 0.95 the gradient −2.04e-5 is confirmed by
+a central difference with h = 1e-7, while h = 1e-4 gives −2.6e-6 and h = 1e-3 +3.6e-7 (at
+β = 0.90 all agree). The local derivative of a long nonlinear rollout need not be the slope
+of its landscape; roughness grows with the resolution and the length of the run. Prefer
+starts on the smooth side, step control (Gauss-Newton rejects steps that do not lower the
+loss), wider ε or level kernels, or shorter fitting windows. Against SPHERIC Test 5
+(benchmarks/calibrate_spheric.py) the RMS misfit of about 18 mm moves by less than 2 %
+over β ∈ [0.9, 0.98], μ ∈ [1e-3, 0.1]: it comes from what β and μ cannot change (the bore
+arrives early: instant gate removal, a 4-particle tailwater at dr = 9.5 mm).
+
 With the hard free-surface rule (11), `SceneConfig(free_surface="hard")`, the particles'
 classification is a step function of β: d(loss)/dβ is zero almost everywhere (and undefined
 where a particle sits exactly at β ρ0), so a gradient carries no information about β.
@@ -198,8 +210,9 @@ def make_solve(rtol: float, maxiter: int):
     started from the previous pressure, a zero tangent right-hand side (β before any particle
     reaches the smooth ramp) then ran CG to `maxiter` towards a zero residual and produced
     0/0 = NaN (measured). Here the warm start is used only when it beats zero
-    (‖b − A x0‖ < ‖b‖), which never changes a primal solve in practice and makes a zero
-    right-hand side cost no iteration. The adjoint solve starts from zero, as in `_pressure`.
+    (‖b − A x0‖ < ‖b‖): a zero right-hand side then costs no iteration, and a primal solve
+    changes only where the previous pressure is a worse start than zero. The adjoint solve
+    starts from zero, as in `_pressure`.
     """
     from ._pressure import _pcg
 

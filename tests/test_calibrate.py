@@ -5,6 +5,7 @@ and (slow) the SPHERIC Test 5 calibration.
 The default tests share one small column collapse (a = 0.05 m, a/dr = 7: 98 fluid and 302
 particles in all, 183 fixed steps to t = 0.1 s) and compile its rollout once per use.
 The twin experiment uses μ = 0.1 Pa·s, not water's 1e-3: see `test_twin_experiment`.
+Measured figures are in benchmarks/results/ (identifiability, gradient_cost, calibrate_spheric).
 """
 
 import json
@@ -178,9 +179,13 @@ def test_checkpoint_policies_give_the_same_gradient(twin, checkpoint):
 def test_twin_experiment(twin):
     """β = 0.94 and μ = 0.1 Pa·s from β = 0.86 and μ = 1 Pa·s (ten times off).
 
-    μ = 0.1 Pa·s because at water's 1e-3 Pa·s this collapse hardly feels viscosity (measured
-    in `benchmarks/results/identifiability.json`). Levenberg-Marquardt on forward-mode
-    Jacobians; the default Adam loop reaches the same point far more slowly (measured there).
+    Why μ = 0.1 Pa·s (measured, benchmarks/results/identifiability.json): at water's 1e-3
+    Pa·s a 10 % change of μ moves the levels of this collapse by 0.26 µm RMS (β + 0.005: 15
+    µm); the noise-free twin is still recovered there, but no measurement could tell. At 0.1
+    Pa·s the same 10 % moves them by 26 µm. Levenberg-Marquardt on forward-mode Jacobians
+    (9-11 rollouts from either side); the default Adam loop (lr 0.1) is not within the
+    tolerance after 60 iterations (from μ = 1: β + 0.0026, μ + 18 %; from μ = 0.01:
+    β + 0.0076, μ − 7 %).
     """
     obj = twin["objective"]("none")
     res = obj.calibrate("gauss-newton", steps=12, progress=False)
