@@ -1,4 +1,4 @@
-"""Command line: ``jisph list``, ``jisph run CASE --out DIR``, ``jisph validate CASE --out DIR``,
+"""Command line: ``jisph list``, ``jisph run CASE --out DIR``, ``jisph run --resume DIR``, ``jisph validate CASE --out DIR``,
 ``jisph sweep CASE --vary beta=0.90:0.98:9 --out DIR``.
 
 Exit codes: 0 success; 2 bad input (one-line reason, nothing written); 3 the simulation stopped
@@ -49,25 +49,52 @@ def _overrides(args) -> dict:
 
 def _run(args):
     from ._cases import CaseError, load_case
-    from ._output import check_output_dir
+    from ._output import RunDirectory, check_output_dir
+    from ._run import read_case_file
 
-    try:
-        case = load_case(args.case, **_overrides(args))
-        case.build()  # geometry errors are input errors: found before anything is written
-    except CaseError as e:
-        _fail(str(e))
-    if args.cmd == "validate" and not case["outputs"]["data"]:
-        _fail(f"case {case.name!r} lists no data to validate against ([outputs] data in "
-              f"{case.path})")
-    out = pathlib.Path(args.out)
-    try:
-        check_output_dir(out, force=args.force)
-    except FileExistsError as e:
-        _fail(str(e))
+    resume = getattr(args, "resume", None)
+    if resume is not None:
+        if args.case is not None or args.out is not None:
+            _fail("--resume OUTDIR takes no CASE and no --out (the case and the directory are "
+                  "those of the run)")
+        if args.dr is not None or args.dtype is not None or args.set:
+            _fail("--resume continues the run as it was started: only --t-end may change")
+        try:
+            case = read_case_file(resume)
+            if args.t_end is not None:
+                case = case.replace(**_overrides(args))
+            run_dir = RunDirectory.open(resume)
+        except (FileNotFoundError, ValueError) as e:
+            _fail(str(e))
+        out = run_dir.path
+    else:
+        if args.case is None or args.out is None:
+            _fail("run needs CASE and --out DIR (or --resume OUTDIR)")
+        try:
+            case = load_case(args.case, **_overrides(args))
+            case.build()  # geometry errors are input errors: found before anything is written
+        except CaseError as e:
+            _fail(str(e))
+        if args.cmd == "validate" and not case["outputs"]["data"]:
+            _fail(f"case {case.name!r} lists no data to validate against ([outputs] data in "
+                  f"{case.path})")
+        out = pathlib.Path(args.out)
+        try:
+            check_output_dir(out, force=args.force)
+        except FileExistsError as e:
+            _fail(str(e))
+        run_dir = RunDirectory(out, force=args.force)
     from ._report import summary_line, write_outputs
     from ._run import simulate
 
-    result = simulate(case, progress=not args.quiet, raise_on_stop=False)
+    try:
+        result = simulate(case, progress=not args.quiet, raise_on_stop=False, run_dir=run_dir,
+                          resume=resume is not None)
+    except KeyboardInterrupt:
+        _fail(f"interrupted; the last complete frame is kept: continue with "
+              f"`jisph run --resume {out}`", 130)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
     summary = write_outputs(result, out)
     print(summary_line(summary))
     if result.error is not None:
@@ -149,6 +176,22 @@ def _sweep(args):
     return 0 if res.ok.all() else 3
 
 
+def _plot(args):
+    from ._report import animate, plot_result
+    from ._run import load_result
+
+    out = pathlib.Path(args.outdir)
+    try:
+        result = load_result(out)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+    written = plot_result(result, out)
+    if len(result.frames) >= 2 and not args.no_animation:
+        written.append(animate(out).name)
+    print(f"{out}: " + ", ".join(written))
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="jisph", description=__doc__.splitlines()[0])
     ap.add_argument("--version", action="store_true", help="print the version and exit")
@@ -157,8 +200,12 @@ def main(argv=None):
     for name, text in (("run", "run a case and write its outputs"),
                        ("validate", "run a case and compare it with its measured data")):
         r = sub.add_parser(name, help=text)
-        r.add_argument("case", help="a case name (see `jisph list`) or a path to a .toml file")
-        r.add_argument("--out", required=True, help="output directory (must be new or empty)")
+        r.add_argument("case", nargs="?",
+                       help="a case name (see `jisph list`) or a path to a .toml file")
+        r.add_argument("--out", help="output directory (must be new or empty)")
+        if name == "run":
+            r.add_argument("--resume", metavar="OUTDIR",
+                           help="continue an interrupted run from its last complete frame")
         r.add_argument("--dr", type=float, help="particle spacing (m)")
         r.add_argument("--t-end", type=float, help="simulated time (s)")
         r.add_argument("--dtype", help="float64 or float32")
@@ -177,6 +224,9 @@ def main(argv=None):
     sw.add_argument("--dtype")
     sw.add_argument("--set", action="append", metavar="KEY=VALUE")
     sw.add_argument("--force", action="store_true")
+    pl = sub.add_parser("plot", help="redraw the plots (and an animation) of a run directory")
+    pl.add_argument("outdir")
+    pl.add_argument("--no-animation", action="store_true")
     args = ap.parse_args(argv)
     if args.version:
         from . import __version__
@@ -193,6 +243,8 @@ def main(argv=None):
         return _run(args)
     if args.cmd == "sweep":
         return _sweep(args)
+    if args.cmd == "plot":
+        return _plot(args)
     ap.print_help()
     return 2
 

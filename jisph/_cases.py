@@ -140,6 +140,9 @@ def _validate(s: dict, path) -> None:
         bad("run.t_end", s["run"]["t_end"], "an end time > 0 (s)")
     if not s["run"]["sample_interval"] > 0:
         bad("run.sample_interval", s["run"]["sample_interval"], "> 0 (s)")
+    if not s["run"]["frame_interval"] >= 0:
+        bad("run.frame_interval", s["run"]["frame_interval"], ">= 0 (s; 0: frames only at the "
+            "start and the end)")
     if s["run"]["chunk_steps"] < 1:
         bad("run.chunk_steps", s["run"]["chunk_steps"], "an integer >= 1")
     g = s["geometry"]
@@ -236,3 +239,11 @@ def load_case(name_or_path, **overrides) -> Case:
             _override(settings, k, v, p)
     _validate(settings, p)
     return Case(p.stem, p, settings)
+
+
+def case_from_settings(name: str, path, settings: dict) -> Case:
+    """A `Case` from complete settings (as saved in a run directory), validated again."""
+    path = pathlib.Path(path)
+    settings = copy.deepcopy(settings)
+    _validate(settings, path)
+    return Case(str(name), path, settings)

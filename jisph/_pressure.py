@@ -26,6 +26,7 @@ The solve is injected: `make_cg_solve(...)` returns ``solve(system, b, x0) -> (x
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -99,6 +100,7 @@ class ProjectionSystem:
     fluid: jax.Array
     s: jax.Array
     mirror: jax.Array
+    a: Optional[jax.Array] = None  # ε ρ0³ a_ij of eq. (8): the stabilising Brookshaw part
 
     expand = PPESystem.expand
     reduce = PPESystem.reduce
@@ -117,11 +119,16 @@ class ProjectionSystem:
         fj = gather(self.fluid, self.idx)
         off = jnp.sum(fj * jnp.sum(self.g * self.g, axis=-1), axis=1)
         own = self.fluid * jnp.sum(jnp.sum(self.g, axis=1) ** 2, axis=-1)
+        if self.a is not None:
+            other = gather(self.mirror, self.idx) != self.mirror[:, None]
+            own = own + jnp.sum(self.a * other, axis=1)
         return self.reduce(off + own)
 
     def matvec(self, x):
         y = self.expand(self.s * x)
         by = self.gradient_transpose(self.gradient(y) * self.fluid[:, None])
+        if self.a is not None:
+            by = by + jnp.sum(self.a, axis=1) * y - jnp.sum(self.a * gather(y, self.idx), axis=1)
         return self.s * self.reduce(by) + (1.0 - self.s**2) * lax.stop_gradient(self._dscale()) * x
 
     def _dscale(self):
@@ -133,7 +140,7 @@ class ProjectionSystem:
 
 
 jax.tree_util.register_dataclass(
-    ProjectionSystem, data_fields=["idx", "g", "fluid", "s", "mirror"], meta_fields=[])
+    ProjectionSystem, data_fields=["idx", "g", "fluid", "s", "mirror", "a"], meta_fields=[])
 
 
 @dataclasses.dataclass(frozen=True)

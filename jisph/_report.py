@@ -194,8 +194,9 @@ def plot_result(result, out: pathlib.Path, comparisons=None) -> list:
         sol = k != 0
         ax.scatter(x[sol, 0], x[sol, 1], s=0.5, c="0.3")
         fl = (k == 0) & act
-        sc = ax.scatter(x[fl, 0], x[fl, 1], s=1.5, c=p[fl], cmap="viridis")
-        fig.colorbar(sc, ax=ax, label="pressure (Pa)")
+        lo, hi = _pressure_range(p[fl])
+        sc = ax.scatter(x[fl, 0], x[fl, 1], s=1.5, c=p[fl], cmap="viridis", vmin=lo, vmax=hi)
+        fig.colorbar(sc, ax=ax, label="pressure (Pa), 1-99 % range", extend="both")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal" if (g["x_end"] - g["x_start"]) < 4 * g["wall_height"] else "auto")
@@ -209,6 +210,15 @@ def plot_result(result, out: pathlib.Path, comparisons=None) -> list:
     return written
 
 
+def _pressure_range(p):
+    """Colour limits: the 1st and 99th percentiles (a few particles in tension at a front
+    would otherwise wash out the hydrostatic field)."""
+    if p.size == 0:
+        return 0.0, 1.0
+    lo, hi = np.percentile(p, [1, 99])
+    return float(min(lo, 0.0)), float(max(hi, lo + 1e-9))
+
+
 def summary_line(summary: dict) -> str:
     parts = [f"{summary['case']}: {summary['steps']} steps to t = {summary['t_end']:.3g} s in "
              f"{summary['wall_s']:.1f} s", f"CG mean {summary['cg_mean']:.0f}"]
@@ -217,3 +227,72 @@ def summary_line(summary: dict) -> str:
             parts.append(f"{cmp['name']}: mean {100 * cmp['mean']:.1f} %, max "
                          f"{100 * cmp['max']:.1f} % ({cmp['n']} points)")
     return "; ".join(parts)
+
+
+def animate(run_dir, path=None, fps: int = 8) -> pathlib.Path:
+    """An animation of the frames of a run directory, particles coloured by pressure with the
+    walls and the bed drawn: ``animation.mp4`` where ffmpeg is available, else
+    ``animation.gif`` (Pillow, which matplotlib depends on). Written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    from ._output import RunDirectory, load_state
+    from ._run import read_case_file
+
+    rd = RunDirectory.open(run_dir)
+    case = read_case_file(rd.path)
+    states = sorted(rd.state_dir.glob("state_*.npz"))
+    frames = []
+    for f in states:
+        try:
+            a, meta = load_state(f, ("position", "pressure", "kind", "active"))
+        except ValueError:
+            continue  # an incomplete frame is skipped (latest_complete_frame warns about it)
+        frames.append((meta["t"], a))
+    if len(frames) < 2:
+        raise ValueError(f"{rd.state_dir}: {len(frames)} complete frame(s); an animation needs "
+                         "at least 2 (set run.frame_interval)")
+    use_ffmpeg = animation.writers.is_available("ffmpeg")
+    path = pathlib.Path(path) if path else rd.path / ("animation.mp4" if use_ffmpeg
+                                                      else "animation.gif")
+    g = case["geometry"]
+    span = g["x_end"] - g["x_start"]
+    fig, ax = plt.subplots(figsize=(min(14, 3 + 2.5 * span / max(g["wall_height"], 1e-9)),
+                                    3.4))
+    a0 = frames[0][1]
+    k = a0["kind"]
+    sol = k != 0
+    ax.scatter(a0["position"][sol, 0], a0["position"][sol, 1], s=0.5, c="0.3")
+    lo, hi = _pressure_range(np.concatenate([a["pressure"][(a["kind"] == 0) & a["active"]]
+                                             for _, a in frames]))
+    fl0 = (k == 0) & a0["active"]
+    sc = ax.scatter(a0["position"][fl0, 0], a0["position"][fl0, 1], s=1.5,
+                    c=a0["pressure"][fl0], cmap="viridis", vmin=lo, vmax=hi)
+    fig.colorbar(sc, ax=ax, label="pressure (Pa), 1-99 % range", extend="both")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_xlim(g["x_start"] - 3 * case.dr, g["x_end"] + 3 * case.dr)
+    ax.set_ylim(-3 * case.dr, g["wall_height"] * 1.05)
+    if span < 4 * g["wall_height"]:
+        ax.set_aspect("equal")
+    title = ax.set_title("")
+    fig.tight_layout()
+
+    def draw(i):
+        t, a = frames[i]
+        fl = (a["kind"] == 0) & a["active"]
+        sc.set_offsets(a["position"][fl])
+        sc.set_array(a["pressure"][fl])
+        title.set_text(f"{case.name}, t = {t:.3f} s")
+        return sc, title
+
+    anim = animation.FuncAnimation(fig, draw, frames=len(frames), blit=False)
+    writer = animation.FFMpegWriter(fps=fps) if use_ffmpeg else animation.PillowWriter(fps=fps)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    anim.save(tmp, writer=writer, dpi=80)
+    tmp.replace(path)
+    plt.close(fig)
+    return path

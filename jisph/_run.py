@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pathlib
 import time as _time
 from typing import Callable, Optional
 
@@ -135,9 +136,94 @@ def _sample_times(case: Case, t_end: float) -> np.ndarray:
     return t[t <= t_end + 1e-12]
 
 
+def _frame_indices(times: np.ndarray, interval: float) -> set:
+    """Indices of the sample times at which a frame is written: the first, the first sample
+    at or after every multiple of `interval` (0: none), and the last."""
+    marks = {0, len(times) - 1}
+    if interval > 0:
+        k = np.floor(times / interval + 1e-9)
+        marks |= set((np.flatnonzero(np.diff(k) > 0) + 1).tolist())
+    return marks
+
+
+_SAMPLES = ("t", "levels", "station_levels", "front", "outflow", "lost")
+_SNAP_FIELDS = ("position", "velocity", "pressure", "kind", "active")
+CASE_FILE = "case.json"
+
+
+def write_case_file(case: Case, run_dir) -> None:
+    """The resolved settings of `case` as ``case.json`` in the run directory (read by resume)."""
+    import json
+
+    from ._output import atomic_write_text
+
+    atomic_write_text(pathlib.Path(run_dir) / CASE_FILE, json.dumps(
+        dict(name=case.name, path=str(case.path), settings=case.settings), indent=1))
+
+
+def read_case_file(run_dir) -> Case:
+    """The `Case` a run directory was started with (its ``case.json``), validated again."""
+    import json
+
+    from ._cases import case_from_settings
+
+    path = pathlib.Path(run_dir) / CASE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: {run_dir} is not a jisph run directory "
+                                "written with frames (nothing to resume)")
+    try:
+        d = json.loads(path.read_text())
+        return case_from_settings(d["name"], d["path"], d["settings"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a valid case file of a run ({e})") from None
+
+
+class _Frames:
+    """Frames of a run directory: a ``.vtu`` for ParaView, the ``run.pvd`` series, and a
+    checksummed state file holding everything a resume needs (the particle state, the samples
+    and snapshots so far, the step history and the table capacities). The state file is
+    written last: it is what makes a frame complete."""
+
+    def __init__(self, run_dir, case: Case, frames=()):
+        from ._output import RunDirectory
+
+        self.dir = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
+        self.case = case
+        self.frames = [tuple(f) for f in frames]  # (t, vtu name)
+
+    def write(self, sim, k_sample: int, samples: dict, snaps: dict, wall_time: float,
+              stopped: Optional[str] = None):
+        from ._output import frame_fields, save_state, state_arrays, write_pvd, write_vtu
+        from ._kernels import lattice_density
+
+        final = stopped is not None
+        if not final:  # the list a resumed run would build from this state
+            sim.rebuild_neighbors()
+        st = sim.state
+        i = len(self.frames)
+        p = sim.params
+        surface = ((np.asarray(st.kind) == Kind.FLUID) & (np.asarray(st.density) < float(
+            p.beta) * float(lattice_density(float(p.h_over_dr), float(p.rho0)))))
+        write_vtu(self.dir.frame_path(i), st.position, frame_fields(st, surface), st.active)
+        arrays = state_arrays(st)
+        arrays.update({f"sample_{k}": np.asarray(v) for k, v in samples.items()})
+        for j, (t, snap) in enumerate(sorted(snaps.items())):
+            arrays.update({f"snap{j}_{k}": v for k, v in snap.items()})
+        arrays.update({f"history_{k}": np.asarray(v) for k, v in sim.history.items()})
+        frames = self.frames + [(float(st.time), self.dir.frame_name(i))]
+        meta = dict(case=self.case.name, t=float(st.time), sample_index=int(k_sample),
+                    capacities=list(sim.capacities), reallocations=sim.reallocations,
+                    cg_failures=int(sim.cg_failures), wall_time=float(wall_time),
+                    snapshot_times=sorted(float(t) for t in snaps), frames=frames,
+                    final=final, stopped=stopped, sim_wall_time=float(sim.wall_time))
+        save_state(self.dir.state_path(i), arrays, meta)
+        self.frames = frames
+        write_pvd(self.dir.pvd_path, self.frames)
+
+
 def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool = False,
              on_sample: Optional[Callable] = None, raise_on_stop: bool = True,
-             **overrides) -> Result:
+             run_dir=None, resume: bool = False, **overrides) -> Result:
     """Run a case (a `Case`, a name or a path; `overrides` as in `load_case`).
 
     Args:
@@ -147,7 +233,27 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
       on_sample: ``on_sample(result_so_far_t, simulation)`` after every sample (host).
       raise_on_stop: re-raise a `SimulationError`; False returns the partial `Result` with
         `error` set (everything up to the last good state is kept).
+      run_dir: a `RunDirectory` (or the path of one) to write frames into: at t = 0, every
+        `run.frame_interval` seconds of simulated time, at the end and where the run stops
+        (see `_Frames`), plus ``case.json``.
+      resume: continue the run of `run_dir` from its last complete frame (`case` is then the
+        one of ``case.json`` unless given; `t_end` may extend the run). The continued run
+        gives the same result as one that was never interrupted: the frame restores the
+        state, the samples, the step history and the table capacities, and an uninterrupted
+        run rebuilds its neighbour list at every frame just as a resumed one must.
     """
+    frame0 = None
+    if resume:
+        if run_dir is None:
+            raise ValueError("resume=True needs the run_dir to resume")
+        from ._output import RunDirectory
+
+        run_dir = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
+        if case is None:
+            case = read_case_file(run_dir.path)
+        frame0 = run_dir.latest_state(None)
+        if frame0 is None:
+            raise FileNotFoundError(f"no complete frame in {run_dir.state_dir} to resume from")
     if not isinstance(case, Case):
         case = load_case(case, **overrides)
     elif overrides:
@@ -155,6 +261,8 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     t_end = case.t_end if t_end is None else float(t_end)
     if not (math.isfinite(t_end) and t_end > 0):
         raise ValueError(f"t_end = {t_end!r}; allowed: a finite time > 0 (s)")
+    if t_end != case.t_end:
+        case = case.replace(**{"run.t_end": t_end})
     scene = case.build()
     sim = scene.simulation(chunk_steps=case["run"]["chunk_steps"])
     if params is not None:
@@ -169,52 +277,146 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     times = _sample_times(case, t_end)
     prof = set(np.round(np.asarray(o["profile_times"], float) * o["time_scale"], 12).tolist())
     n_fluid = scene.geometry.n_fluid
-    levels, st_levels, front, outflow, lost, snaps, done = [], [], [], [], [], {}, []
+    samples = {k: [] for k in _SAMPLES}
+    snaps = {}
     error = None
+    frames = None
+    wall0 = 0.0
+    k_start = 0
+    if run_dir is not None:
+        frames = _Frames(run_dir, case)
+        if frame0 is None:
+            write_case_file(case, frames.dir.path)
+    if frame0 is not None:
+        k_start, wall0 = _restore(frame0, sim, samples, snaps, frames, times)
+    frame_at = _frame_indices(times, case["run"]["frame_interval"])
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=float(t_end), unit="s sim", mininterval=1.0, bar_format="{l_bar}{bar}| {n:.3f}/"
-                   "{total:.3f} s [{elapsed}<{remaining}{postfix}]")
-    t0 = _time.perf_counter()
+        bar = tqdm(total=float(t_end), initial=float(times[k_start]), unit="s sim",
+                   mininterval=1.0, bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s "
+                   "[{elapsed}<{remaining}{postfix}]")
+    t0 = _time.perf_counter() - wall0
 
     def sample(t):
         st = sim.state
         pos, kind, act = (np.asarray(a) for a in (st.position, st.kind, st.active))
-        levels.append(measure_level(pos, kind, act, x_grid, dr, bed))
-        st_levels.append(measure_level(pos, kind, act, stations, dr, bed))
+        samples["levels"].append(measure_level(pos, kind, act, x_grid, dr, bed))
+        samples["station_levels"].append(measure_level(pos, kind, act, stations, dr, bed))
         live = (kind == Kind.FLUID) & act
-        front.append(float(pos[live, 0].max()) + 0.5 * dr if live.any() else math.nan)
+        samples["front"].append(float(pos[live, 0].max()) + 0.5 * dr if live.any()
+                                else math.nan)
         gone = n_fluid - int(np.sum(act[kind == Kind.FLUID]))
-        lost.append(sim.lost)
-        outflow.append((gone - sim.lost) * dr * dr)
-        done.append(t)
+        samples["lost"].append(sim.lost)
+        samples["outflow"].append((gone - sim.lost) * dr * dr)
+        samples["t"].append(t)
         if round(t, 12) in prof:
-            snaps[float(t)] = {k: np.asarray(getattr(st, k)) for k in
-                               ("position", "velocity", "pressure", "kind", "active")}
+            snaps[float(t)] = {k: np.asarray(getattr(st, k)) for k in _SNAP_FIELDS}
+
+    def frame(k, stopped=None):
+        if frames is not None:
+            frames.write(sim, k, _stacked(samples, len(stations)), snaps,
+                         _time.perf_counter() - t0, stopped)
 
     try:
-        sample(0.0)
-        for t in times[1:]:
-            sim.advance(float(t))
-            sample(float(t))
+        if frame0 is None:
+            sample(0.0)
+            frame(0)
+        for k in range(k_start + 1, len(times)):
+            t = float(times[k])
+            sim.advance(t)
+            sample(t)
+            if k in frame_at:
+                frame(k)
             if bar is not None:
                 its = sim.history["cg_iterations"][-200:]
                 bar.set_postfix_str(f"{sim.steps / max(1e-9, sim.wall_time):.0f} steps/s, "
                                     f"CG {np.mean(its):.0f} its", refresh=False)
-                bar.update(float(t) - bar.n)
+                bar.update(t - bar.n)
             if on_sample is not None:
-                on_sample(float(t), sim)
+                on_sample(t, sim)
     except SimulationError as e:
         error = e
+        frame(len(samples["t"]) - 1, stopped=str(e))  # the last good state, for inspection
         if raise_on_stop:
             raise
     finally:
         if bar is not None:
             bar.close()
-    return Result(case=case, scene=scene, simulation=sim, t=np.asarray(done), x=x_grid,
-                  levels=np.asarray(levels), stations=stations,
-                  station_levels=np.asarray(st_levels).reshape(len(done), len(stations)),
-                  front=np.asarray(front), outflow=np.asarray(outflow), lost=np.asarray(lost), snapshots=snaps,
-                  error=error, wall_time=_time.perf_counter() - t0)
+    arr = _stacked(samples, len(stations))
+    return Result(case=case, scene=scene, simulation=sim, t=arr["t"], x=x_grid,
+                  levels=arr["levels"], stations=stations,
+                  station_levels=arr["station_levels"], front=arr["front"],
+                  outflow=arr["outflow"], lost=arr["lost"], snapshots=snaps, error=error,
+                  wall_time=_time.perf_counter() - t0)
+
+
+def _stacked(samples: dict, n_stations: int) -> dict:
+    out = {k: np.asarray(v) for k, v in samples.items()}
+    out["station_levels"] = out["station_levels"].reshape(len(out["t"]), n_stations)
+    return out
+
+
+def _restore(frame, sim, samples, snaps, frames, times):
+    """Load a complete frame into a fresh simulation; returns (sample index, wall time)."""
+    from ._output import state_from_arrays
+
+    a, meta = frame.arrays, frame.meta
+    if meta.get("final"):
+        raise ValueError(f"{frame.path}: the run stopped there ({meta.get('case')}, t = "
+                         f"{meta['t']:.6g} s); a stopped run is not resumed - change the "
+                         "case and start a new run")
+    k = int(meta["sample_index"])
+    if k >= len(times) or abs(float(times[k]) - meta["t"]) > 1e-9:
+        raise ValueError(f"{frame.path}: frame time {meta['t']} s is not a sample time of this "
+                         "case's schedule (was the case changed?)")
+    state = state_from_arrays(a)
+    if state.n != sim.state.n:
+        raise ValueError(f"{frame.path}: {state.n} particles, the case builds {sim.state.n}")
+    sim.state = state
+    n_nb, n_cell, n_pair = meta["capacities"]
+    sim.rebuild_neighbors(n_nb, n_cell)
+    sim.pair_capacity = int(n_pair)
+    sim.reallocations = list(meta["reallocations"])
+    sim.cg_failures = int(meta["cg_failures"])
+    sim.wall_time = float(meta["sim_wall_time"])
+    for key in sim.history:
+        sim.history[key] = a[f"history_{key}"].tolist()
+    for key in _SAMPLES:
+        samples[key] = list(a[f"sample_{key}"])
+    for j, t in enumerate(meta["snapshot_times"]):
+        snaps[float(t)] = {f: a[f"snap{j}_{f}"] for f in _SNAP_FIELDS}
+    frames.frames = [tuple(f) for f in meta["frames"]]
+    return k, float(meta["wall_time"])
+
+
+def load_result(run_dir) -> Result:
+    """The `Result` of a run directory, from its ``case.json`` and newest complete frame
+    (samples, snapshots and the final state; `simulation` is None, `error` the stop message
+    as a string when the run stopped). Used by ``jisph plot``."""
+    from ._output import RunDirectory, state_from_arrays
+
+    rd = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
+    case = read_case_file(rd.path)
+    frame = rd.latest_state()
+    if frame is None:
+        raise FileNotFoundError(f"no complete frame in {rd.state_dir}")
+    a, meta = frame.arrays, frame.meta
+    scene = case.build()
+    g = case["geometry"]
+    n_grid = int(round((g["x_end"] - g["x_start"]) / case.dr))
+    o = case["outputs"]
+    stations = np.asarray(o["gauges"], float) * o["length_scale"]
+    smp = {k: a[f"sample_{k}"] for k in _SAMPLES}
+    snaps = {float(t): {f: a[f"snap{j}_{f}"] for f in _SNAP_FIELDS}
+             for j, t in enumerate(meta["snapshot_times"])}
+    res = Result(case=case, scene=scene, simulation=None, t=smp["t"],
+                 x=np.linspace(g["x_start"], g["x_end"], n_grid + 1), levels=smp["levels"],
+                 stations=stations,
+                 station_levels=smp["station_levels"].reshape(len(smp["t"]), len(stations)),
+                 front=smp["front"], outflow=smp["outflow"], lost=smp["lost"], snapshots=snaps,
+                 error=meta.get("stopped"), wall_time=float(meta["wall_time"]))
+    res.final_state = state_from_arrays(a)
+    res.frames = [(float(t), rd.path / name) for t, name in meta["frames"]]
+    return res

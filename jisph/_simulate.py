@@ -173,6 +173,20 @@ class Simulation:
             f"capacities (neighbours, cell, pairs) {before} -> {after}; rerunning from the last "
             "good state (recompiles once)", CapacityWarning, stacklevel=3)
 
+    def rebuild_neighbors(self, min_capacity: int = 0, min_cell_capacity: int = 0) -> None:
+        """Rebuild the neighbour list from the current positions, keeping at least the current
+        (or the given) capacities. Frames do this so that a resumed run, which must build its
+        list from the saved state, continues with exactly the list an uninterrupted run has."""
+        self.nbrs = nb.allocate(self.spec, self.state.position,
+                                min_capacity=max(min_capacity, self.nbrs.idx.shape[1]),
+                                min_cell_capacity=max(min_cell_capacity,
+                                                      self.nbrs.cell_list_capacity))
+
+    @property
+    def capacities(self) -> tuple:
+        """(neighbour slots, cell capacity, pair slots): the compiled chunk's table sizes."""
+        return self._key()
+
     # -- time loop ----------------------------------------------------------------------------
     def advance(self, t_target: float, params: Optional[Params] = None,
                 callback: Optional[Callable] = None) -> ParticleState:

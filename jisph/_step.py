@@ -121,6 +121,7 @@ class SceneConfig:
     max_step_displacement: float = 0.25
     skin: float = 0.6
     dt_max: Optional[float] = None
+    projection_stabilisation: float = 0.0
 
     def __post_init__(self):
         def need(name, value, allowed):
@@ -353,7 +354,11 @@ def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, 
         system = PPESystem(pr.idx, a, s, state.mirror)
         return system, -s * system.reduce(rhs), state.pressure, jnp.ones_like(rho_op)
     gm = m * pr.f[..., None] * pr.rij
-    system = ProjectionSystem(pr.idx, gm, fluid.astype(gm.dtype), s, state.mirror)
+    stab = None
+    if config.projection_stabilisation > 0:
+        stab = (config.projection_stabilisation * params.rho0**3
+                * ops.laplacian_weights(pr, m, rho_op, eta))
+    system = ProjectionSystem(pr.idx, gm, fluid.astype(gm.dtype), s, state.mirror, stab)
     b = -s * system.reduce(rho_op * rhs)
     return system, b, state.pressure / rho_op**2, rho_op**2  # unknown π = P / ρ²
 

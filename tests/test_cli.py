@@ -73,3 +73,106 @@ def test_sweep_runs_members_in_one_compile(tmp_path):
     assert r.returncode == 0, r.stderr
     text = (out / "sweep.csv").read_text()
     assert "1 trace(s)" in text and text.count("\n0.9") >= 1
+
+
+# -- frames, restart and plots ---------------------------------------------------------------
+
+RUN_MM = ("run", "martin_moyce_1952", "--t-end", "0.1", "--set", "run.frame_interval=0.02",
+          "--quiet")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "full"
+    r = jisph(*RUN_MM, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_run_writes_frames_for_paraview(uninterrupted):
+    """One .vtu per frame (t = 0, every 0.02 s, the end), a .pvd series listing them in
+    order, and a verified state file per frame; the .vtu load back with meshio with the
+    active particles and the documented fields."""
+    import meshio
+    import xml.etree.ElementTree as ET
+
+    from jisph._output import load_state
+
+    out = uninterrupted
+    vtus = sorted((out / "frames").glob("frame_*.vtu"))
+    assert len(vtus) == 6  # t = 0, 0.02, ..., 0.1
+    ds = ET.parse(out / "run.pvd").getroot().findall(".//DataSet")
+    assert [d.get("file") for d in ds] == [f"frames/{v.name}" for v in vtus]
+    times = [float(d.get("timestep")) for d in ds]
+    assert times == sorted(times) and abs(times[-1] - 0.1) < 1e-9
+    arrays, meta = load_state(out / "state" / "state_00005.npz")
+    mesh = meshio.read(vtus[-1])
+    assert len(mesh.points) == int(arrays["active"].sum())
+    assert {"pressure", "velocity", "density", "kind", "free_surface"} <= set(mesh.point_data)
+    assert abs(meta["t"] - 0.1) < 1e-12
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path, uninterrupted):
+    """Kill -9 a run after some frames, leave a truncated newer state file and a temporary
+    file behind (a kill in the middle of writing a frame), resume: the final state and the
+    gauges equal the uninterrupted run's, bit for bit."""
+    import signal
+    import time
+
+    import numpy as np
+
+    from jisph._output import load_state
+
+    out = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, "-m", "jisph", *RUN_MM, "--out", str(out)],
+                         env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    target = out / "state" / "state_00002.npz"
+    t0 = time.time()
+    while not target.exists() and p.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    states = sorted((out / "state").glob("state_*.npz"))
+    assert 3 <= len(states) < 6, "the run was not interrupted in the middle"
+    last = states[-1]
+    nxt = last.with_name(f"state_{len(states):05d}.npz")
+    nxt.write_bytes(last.read_bytes()[:2000])  # a half-written frame
+    (out / "state" / f".{nxt.name}.tmp123").write_bytes(b"partial")
+    r = jisph("run", "--resume", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "skipping" in r.stderr and nxt.name in r.stderr  # said loudly
+    a, _ = load_state(uninterrupted / "state" / "state_00005.npz")
+    b, _ = load_state(out / "state" / "state_00005.npz")
+    for key in ("position", "velocity", "pressure", "step", "time"):
+        assert np.array_equal(a[key], b[key]), key
+    assert (uninterrupted / "gauges.csv").read_text() == (out / "gauges.csv").read_text()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["run", "--resume", "{tmp}/nothing"], "is not a jisph run directory"),
+    (["run", "still_tank", "--resume", "{tmp}"], "takes no CASE"),
+    (["plot", "{tmp}/nothing"], "nothing does not exist"),
+])
+def test_bad_resume_and_plot_exit_2(tmp_path, args, message):
+    r = jisph(*[a.format(tmp=tmp_path) for a in args], "--quiet" if args[0] == "run" else
+              "--no-animation")
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "nothing").exists()
+
+
+def test_plot_redraws_from_the_run_directory(tmp_path, uninterrupted):
+    """`jisph plot OUTDIR` draws the comparison, the snapshots and an animation from the
+    files alone (Agg, no display): non-empty images."""
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(uninterrupted, out)
+    for png in out.glob("*.png"):
+        png.unlink()
+    r = jisph("plot", str(out))
+    assert r.returncode == 0, r.stderr
+    assert (out / "front.png").stat().st_size > 5000
+    assert (out / "snapshot_t0.100.png").stat().st_size > 5000
+    anim = [p for p in out.iterdir() if p.name.startswith("animation.")]
+    assert len(anim) == 1 and anim[0].stat().st_size > 10000

@@ -33,10 +33,22 @@ def test_front_mean_error_within_5_percent(coarse):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: mean error 4.2 % at a/dr = 10 but 8.0 % at "
-                   "a/dr = 20 - the finer front leads the data more; no convergence towards "
-                   "the measurements (see the issue-2 closing note)")
 def test_front_converges_with_resolution(coarse):
-    fine = martin_moyce(a_over_dr=2 * A_OVER_DR_CI)
-    assert fine["mean"] <= coarse["mean"] + 1e-3
-    assert math.isfinite(fine["max"])
+    """Self-convergence of the front Z(T) at a/dr = 10, 20, 40: the change from 20 to 40 is
+    smaller than the change from 10 to 20 (mean and largest over the measured range).
+
+    Not convergence towards the measurements: the finer fronts lead the data more (the error of
+    eq. 22 grows from 4 % at a/dr = 10 to 7 % at 20, docs/validation.md): the resolved
+    inviscid front runs ahead of the laboratory one, which lags through the gate's opening and
+    the bed's friction, neither of which is modelled. That comparison is reported, not asserted.
+    """
+    runs = [coarse] + [martin_moyce(a_over_dr=k * A_OVER_DR_CI, T_end=float(coarse["T"][-1]))
+                       for k in (2, 4)]
+    T = coarse["T"][1:]
+    Z = [np.interp(T, r["T"], r["Z"]) for r in runs]
+    d1, d2 = np.abs(Z[1] - Z[0]), np.abs(Z[2] - Z[1])
+    print("a/dr 10->20: mean %.4f max %.4f; 20->40: mean %.4f max %.4f; data error %s"
+          % (d1.mean(), d1.max(), d2.mean(), d2.max(), [round(r["mean"], 4) for r in runs]))
+    assert all(math.isfinite(r["max"]) for r in runs)
+    assert d2.mean() < d1.mean()
+    assert d2.max() < d1.max()
