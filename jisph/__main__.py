@@ -176,6 +176,66 @@ def _sweep(args):
     return 0 if res.ok.all() else 3
 
 
+def _calibrate(args):
+    import json
+
+    import numpy as np
+
+    from ._cases import CaseError, load_case
+    from ._output import atomic_write_text, check_output_dir, write_csv
+
+    names = [n.strip().removeprefix("physics.") for n in args.fit.split(",") if n.strip()]
+    try:
+        case = load_case(args.case, **_overrides(args))
+        scene = case.build()
+        from ._calibrate import Objective, case_data_points
+
+        data = case_data_points(case)
+        kw = {} if args.dt_max is None else dict(dt_max=args.dt_max)
+        if args.optimizer not in ("gauss-newton", "adam"):
+            raise ValueError(f"--optimizer {args.optimizer!r}; allowed: gauss-newton, adam")
+        if not args.steps >= 1:
+            raise ValueError(f"--steps {args.steps}: allowed an integer >= 1")
+        out = pathlib.Path(args.out)
+        check_output_dir(out, force=args.force)
+        obj = Objective(scene, data, scene.params, names, checkpoint=args.checkpoint,
+                        rollout_kwargs=kw)
+    except (CaseError, ValueError, FileExistsError) as e:
+        _fail(str(e))
+    from ._calibrate import RolloutError
+
+    try:
+        res = obj.calibrate("gauss-newton" if args.optimizer == "gauss-newton" else None,
+                            steps=args.steps, progress=not args.quiet,
+                            learning_rate=args.learning_rate)
+    except RolloutError as e:
+        _fail(f"the rollout failed: {e}", 3)
+    out.mkdir(parents=True, exist_ok=True)
+    start = {n: float(getattr(scene.params, n)) for n in names}
+    summary = dict(case=case.name, case_file=str(case.path), dr=case.dr, t_end=case.t_end,
+                   parameters=names, optimizer=args.optimizer, start=start,
+                   calibrated=res.values, misfit_before_m=res.misfit_before,
+                   misfit_after_m=res.misfit_after, evaluations=res.evaluations,
+                   rollout_steps=res.n_steps, points=int(len(data["t"])),
+                   loss_history_m2=np.asarray(res.loss_history).tolist(),
+                   value_history={k: np.asarray(v).tolist() for k, v in
+                                  res.value_history.items()},
+                   wall_s=round(res.wall_time, 2))
+    atomic_write_text(out / "calibration.json", json.dumps(summary, indent=2))
+    write_csv(out / "calibration.csv",
+              dict(t_s=data["t"], x_m=data["x"], measured_m=data["level"],
+                   before_m=res.levels_before, after_m=res.levels_after),
+              [f"jisph calibrate {case.name}: {', '.join(names)} by {args.optimizer}; "
+               f"smooth level (area per length) at the measured points",
+               "sources: " + ", ".join(sorted(set(data["source"].tolist())))],
+              {"t_s": "s", "x_m": "m", "measured_m": "m", "before_m": "m", "after_m": "m"})
+    vals = ", ".join(f"{k} {start[k]:.6g} -> {v:.6g}" for k, v in res.values.items())
+    print(f"{case.name}: {vals}; RMS misfit {1e3 * res.misfit_before:.2f} -> "
+          f"{1e3 * res.misfit_after:.2f} mm over {len(data['t'])} points "
+          f"({res.evaluations} rollouts of {res.n_steps} steps, {res.wall_time:.0f} s) -> {out}")
+    return 0
+
+
 def _plot(args):
     from ._report import animate, plot_result
     from ._run import load_result
@@ -224,6 +284,22 @@ def main(argv=None):
     sw.add_argument("--dtype")
     sw.add_argument("--set", action="append", metavar="KEY=VALUE")
     sw.add_argument("--force", action="store_true")
+    ca = sub.add_parser("calibrate", help="fit Params (beta, mu) by gradient to the case's "
+                        "measured levels")
+    ca.add_argument("case")
+    ca.add_argument("--out", required=True)
+    ca.add_argument("--fit", default="beta,mu", help="comma-separated Params fields")
+    ca.add_argument("--optimizer", default="gauss-newton", help="gauss-newton or adam")
+    ca.add_argument("--steps", type=int, default=8, help="iterations")
+    ca.add_argument("--learning-rate", type=float, default=0.1, help="for adam")
+    ca.add_argument("--checkpoint", default="sqrt", help="none, step or sqrt (reverse mode)")
+    ca.add_argument("--dt-max", type=float, help="fixed step of the rollout (s)")
+    ca.add_argument("--dr", type=float)
+    ca.add_argument("--t-end", type=float)
+    ca.add_argument("--dtype")
+    ca.add_argument("--set", action="append", metavar="KEY=VALUE")
+    ca.add_argument("--force", action="store_true")
+    ca.add_argument("--quiet", action="store_true")
     pl = sub.add_parser("plot", help="redraw the plots (and an animation) of a run directory")
     pl.add_argument("outdir")
     pl.add_argument("--no-animation", action="store_true")
@@ -245,6 +321,8 @@ def main(argv=None):
         return _sweep(args)
     if args.cmd == "plot":
         return _plot(args)
+    if args.cmd == "calibrate":
+        return _calibrate(args)
     ap.print_help()
     return 2
 

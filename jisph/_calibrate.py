@@ -949,6 +949,47 @@ def spheric_test5_data(snapshots=None, drop_overturned=True):
 _CASES = {"spheric_test5": spheric_test5}
 
 
+def case_data_points(case, t_end: Optional[float] = None) -> dict:
+    """The measured levels a case lists (``[outputs] data`` of kind "level" and "profiles")
+    as calibration points ``dict(t, x, level, source)`` (s, m, m), with the selection of
+    `_validate.compare`: t ≤ t_end (and the entry's t_max), x inside the channel (and ≤
+    x_max), "level" depths > 2 dr; overturned parts of digitised profiles are dropped (the
+    smooth level is a depth). Raises ValueError naming the case when nothing is left."""
+    from ._data import read_csv
+
+    t_end = case.t_end if t_end is None else float(t_end)
+    g = case["geometry"]
+    ts, xs, ys, src = [], [], [], []
+    for entry in case["outputs"]["data"]:
+        kind, name = entry["kind"], entry["file"]
+        if kind == "level":
+            d = read_csv(name, required=("t_s", "x_m", "h_m"))
+            t, x, y = d["t_s"], d["x_m"], d["h_m"]
+            keep = (y > 2 * case.dr) & (t <= min(entry.get("t_max", np.inf), t_end) + 1e-12)
+            keep &= (x >= g["x_start"]) & (x <= min(g["x_end"], entry.get("x_max", np.inf)))
+        elif kind == "profiles":
+            d = read_csv(name, required=("t_s", "x_cm", "y_cm"))
+            t, x, y = d["t_s"], d["x_cm"] / 100.0, d["y_cm"] / 100.0
+            keep = (t <= t_end + 1e-12) & (x >= g["x_start"]) & (x <= g["x_end"])
+            for tt in np.unique(t):
+                m = np.flatnonzero(t == tt)
+                keep[m] &= ~overturned(x[m])
+        else:
+            continue
+        ts.append(t[keep])
+        xs.append(x[keep])
+        ys.append(y[keep])
+        src += [name] * int(keep.sum())
+    n = sum(len(v) for v in ts)
+    if n == 0:
+        kinds = sorted({e["kind"] for e in case["outputs"]["data"]}) or ["none"]
+        raise ValueError(f"case {case.name!r} has no measured levels to calibrate against up "
+                         f"to t = {t_end:g} s (its data kinds: {', '.join(kinds)}; calibration "
+                         "needs 'level' or 'profiles' data)")
+    return dict(t=np.concatenate(ts), x=np.concatenate(xs), level=np.concatenate(ys),
+                source=np.asarray(src))
+
+
 def _resolve(scene_or_case):
     if isinstance(scene_or_case, str):
         if scene_or_case not in _CASES:

@@ -176,3 +176,34 @@ def test_plot_redraws_from_the_run_directory(tmp_path, uninterrupted):
     assert (out / "snapshot_t0.100.png").stat().st_size > 5000
     anim = [p for p in out.iterdir() if p.name.startswith("animation.")]
     assert len(anim) == 1 and anim[0].stat().st_size > 10000
+
+
+def test_calibrate_writes_its_fit(tmp_path):
+    """`jisph calibrate` on a coarse SPHERIC Test 5 to the first measured snapshot: the
+    summary and the points are written, the misfit does not grow (Levenberg-Marquardt
+    accepts only steps that lower the loss)."""
+    out = tmp_path / "cal"
+    r = jisph("calibrate", "spheric_test5", "--dr", "0.019", "--t-end", "0.16", "--steps", "2",
+              "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "calibration.json").read_text())
+    assert s["parameters"] == ["beta", "mu"] and s["points"] > 20
+    assert s["misfit_after_m"] <= s["misfit_before_m"]
+    assert 0.8 < s["calibrated"]["beta"] < 0.99 and s["calibrated"]["mu"] > 0
+    assert (out / "calibration.csv").read_text().count("\n") > s["points"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["martin_moyce_1952"], "has no measured levels to calibrate against"),
+    (["spheric_test5", "--fit", "beta,nu"], "unknown parameter 'nu'"),
+    (["spheric_test5", "--optimizer", "sgd"], "--optimizer 'sgd'; allowed"),
+])
+def test_calibrate_bad_input_exits_2(tmp_path, args, message):
+    out = tmp_path / "o"
+    r = jisph("calibrate", *args, "--out", str(out), "--quiet")
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    # one error line (warnings about the case's geometry may precede it), no traceback
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1].startswith("jisph: error:") and message in lines[-1]
+    assert "Traceback" not in r.stderr
+    assert not out.exists()
