@@ -17,7 +17,8 @@ from ._ensemble import EnsembleResult, params_grid, simulate_batch, stack_params
 from ._geometry import Geometry  # noqa: E402
 from ._neighbors import NeighborSpec  # noqa: E402
 from ._pressure import PPESystem, SolveInfo, dense_solve, make_cg_solve  # noqa: E402
-from ._run import Result, simulate  # noqa: E402
+from ._run import Result, load_result, simulate  # noqa: E402
+from ._validate import compare  # noqa: E402
 from ._results import Code, SimulationError, describe  # noqa: E402
 from ._scenes import Scene, column_collapse, still_tank  # noqa: E402
 from ._simulate import CapacityWarning, ConvergenceWarning, LostWarning, Simulation  # noqa: E402,E501
@@ -27,7 +28,8 @@ from ._step import SceneConfig, StepInfo, initial_state, make_step  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "Case", "CaseError", "EnsembleResult", "Result", "available_cases", "load_case",
+    "Case", "CaseError", "EnsembleResult", "Result", "available_cases", "compare", "load_case",
+    "load_result",
     "params_grid", "simulate", "simulate_batch", "stack_params",
     "CapacityWarning", "Code", "ConvergenceWarning", "LostWarning", "Geometry", "Kind",
     "NeighborSpec",
