@@ -164,7 +164,11 @@ def _pcg(matvec, b, x0, dinv, rtol, maxiter):
     """
     dot = lambda u, v: jnp.sum(u * v)  # noqa: E731
     bnorm = jnp.sqrt(dot(b, b))
-    tol2 = (rtol * bnorm) ** 2
+    # the recursive residual drifts from the true one by rounding; in float32 that drift is
+    # about the tolerance itself (measured: true residuals 1.0002-1.25 x cg_rtol at a
+    # recursive cg_rtol), so float32 iterates to half the tolerance and meets it truly
+    margin = 0.5 if b.dtype == jnp.float32 else 1.0
+    tol2 = (margin * rtol * bnorm) ** 2
     r0 = b - matvec(x0)
     z0 = dinv * r0
     state0 = (x0, r0, z0, dot(r0, z0), jnp.asarray(0, jnp.int32))

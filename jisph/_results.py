@@ -16,7 +16,7 @@ class Code(enum.IntFlag):
     CELL_OVERFLOW = 1 << 1  # jax-md cell list ran out of slots (recoverable)
     PAIR_OVERFLOW = 1 << 2  # the pruned 2h pair table ran out of slots (recoverable)
     NONFINITE = 1 << 3  # NaN or Inf in positions, velocities or pressure (fatal)
-    CG_NOT_CONVERGED = 1 << 4  # the pressure solve hit its iteration limit (reported)
+    CG_NOT_CONVERGED = 1 << 4  # the pressure solve's true residual is above cg_rtol (reported)
     STEP_TOO_LARGE = 1 << 5  # a particle moved further in one step than the list allows (fatal)
     LEFT_DOMAIN = 1 << 6  # a fluid particle left the neighbour-search box (fatal)
     LOST_PARTICLES = 1 << 7  # fluid left the box and was removed and counted (reported)
@@ -35,8 +35,8 @@ MESSAGES = {
     "it is grown and the chunk rerun (raise `pair_capacity_factor` to avoid the rerun)",
     Code.NONFINITE: "a position, velocity or pressure became NaN or Inf: the run is unstable; "
     "lower `cfl`, check the PPE options (source, clamp_negative_pressure) or refine dr",
-    Code.CG_NOT_CONVERGED: "the pressure solve stopped at `cg_maxiter` before reaching "
-    "`cg_rtol`; raise `cg_maxiter` or loosen `cg_rtol`",
+    Code.CG_NOT_CONVERGED: "the pressure solve ended (at `cg_maxiter`, or at the rounding floor "
+    "of the dtype) with a true residual above `cg_rtol`; raise `cg_maxiter` or loosen `cg_rtol`",
     Code.STEP_TOO_LARGE: "a particle moved more than `max_step_displacement` in one step, so the "
     "neighbour list may miss pairs; lower `cfl`",
     Code.LEFT_DOMAIN: "a fluid particle left the domain box through a wall; the walls leak: "

@@ -93,7 +93,10 @@ class SceneConfig:
       blow_up_speed: a fluid speed above this multiple of Params.u_ref (≈ sqrt(g H)) stops
         the run (BLOW_UP) instead of letting the time step collapse towards zero.
       clamp_negative_pressure: set P < 0 to 0 after the solve (a common ISPH stabiliser).
-      cg_rtol: relative residual at which CG stops.
+      cg_rtol: relative residual at which CG stops; 0 (default) chooses by dtype: 1e-6 in
+        float64, 1e-4 in float32 (whose rounding floor, measured on the collapse of Martin &
+        Moyce, is a true residual of about 1e-5: a float32 solve asked for 1e-6 never gets
+        there and reports every step as not converged).
       cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
       max_step_displacement: largest displacement per step, in dr, that the neighbour list
         covers; a larger one stops the run (STEP_TOO_LARGE).
@@ -116,7 +119,7 @@ class SceneConfig:
     divergence_form: str = "difference"
     free_surface: str = "smooth"
     clamp_negative_pressure: bool = False
-    cg_rtol: float = 1e-6
+    cg_rtol: float = 0.0
     cg_maxiter: int = 1000
     max_step_displacement: float = 0.25
     skin: float = 0.6
@@ -142,6 +145,8 @@ class SceneConfig:
                              "laplacian='projection' (its adjoint pair)")
         need("free_surface", self.free_surface, SURFACE_RULES)
         need("dtype", self.dtype, ("float64", "float32"))
+        if float(self.cg_rtol) == 0.0:
+            object.__setattr__(self, "cg_rtol", 1e-6 if self.dtype == "float64" else 1e-4)
         for name in ("dr", "cg_rtol", "max_step_displacement", "skin"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"SceneConfig.{name} must be > 0, got {getattr(self, name)!r}")

@@ -1,0 +1,62 @@
+"""The short stress set (issue 5); the full suite is `python -m benchmarks.stress`
+(benchmarks/results/stress.json). Each run: no NaN/Inf, no fluid across a wall, the mass exact
+(fluid particle count), kinetic energy bounded; a run pushed too far stops loudly with its
+last good state."""
+
+import numpy as np
+import pytest
+
+import jisph
+from benchmarks import stress
+
+
+@pytest.fixture(scope="module")
+def still():
+    return stress.still_tank(t_end=1.0, laplacian="brookshaw")
+
+
+@pytest.fixture(scope="module")
+def jitter():
+    return stress.still_tank(t_end=1.0, jitter=0.2, laplacian="brookshaw")
+
+
+def _sound(r):
+    assert r["stopped"] is None, r["stopped"]
+    assert r["finite"]
+    assert r["crossed_wall"] == 0
+    assert r["n_fluid"] == r["n_fluid_start"]  # mass = n rho0 dr^2, exact
+    assert r["cg_failures"] == 0
+
+
+def test_still_tank_energy_stays_small(still):
+    """1 s of still water: kinetic energy below 1e-4 M g H (measured 3.9e-5 at 1 s, and
+    growing: the 20 s run of the benchmark shows whether it stays bounded)."""
+    _sound(still)
+    assert still["ke_max_over_MgH"] < 1e-4
+
+
+def test_jittered_still_tank_relaxes(jitter):
+    """Positions jittered by up to 0.2 dr: the released energy (measured peak 6.2e-4 M g H
+    at 0.1 s) decays rather than grows (measured 1.8e-4 at 1 s)."""
+    _sound(jitter)
+    ke = np.asarray(jitter["ke_over_MgH"])
+    assert ke.max() < 1e-3
+    assert ke[-1] < 0.5 * ke.max()
+
+
+def test_float32_follows_float64():
+    """The collapse to 0.1 s in float32 and float64: fronts within 1e-3 a (measured 3e-7 a)."""
+    r = stress.dtype_compare(t_end=0.1)
+    for k in ("float32", "float64"):
+        _sound(r[k])
+    assert r["front_difference_over_a"] < 1e-3
+
+
+def test_too_large_a_step_stops_loudly_with_the_last_good_state():
+    """CFL 0.3 lets the front move more than the neighbour guard (0.25 dr) in one step: the
+    run stops naming the step, the time and the cause, and keeps a finite state."""
+    r = stress.collapse(t_end=0.1, cfl=0.3)
+    assert r["stopped"] is not None
+    assert "STEP_TOO_LARGE" in r["stopped"] and "step" in r["stopped"] and "t =" in r["stopped"]
+    assert r["last_good_state_finite"] and r["crossed_wall"] == 0
+    assert 0 < r["t"] < 0.1
