@@ -31,6 +31,10 @@ _DATA_KEYS = {"file": str, "kind": str, "t_max": float, "a": float, "x_max": flo
 DATA_KINDS = ("level", "front", "profiles")
 
 
+DATA_COLUMNS = {"level": ("t_s", "x_m", "h_m"), "front": ("T", "Z"),
+                "profiles": ("t_s", "x_cm", "y_cm")}
+
+
 class CaseError(ValueError):
     """A case file or override is invalid; the message names the key, value and file."""
 
@@ -94,6 +98,24 @@ def _check_table(entry, keys: dict, where: str, required=None):
     if missing:
         raise CaseError(f"{where}: missing key(s) {', '.join(missing)}")
     return {k: float(v) if keys[k] is float else v for k, v in entry.items()}
+
+
+def _check_data_file(entry: dict, where: str) -> None:
+    """The data file exists (in cases/data or as a path) and has its kind's columns: found at
+    load time, before a run, not after it."""
+    from ._data import DATA_DIR, read_csv
+
+    f = pathlib.Path(entry["file"])
+    p = f if f.is_absolute() or f.exists() else DATA_DIR / f
+    if not p.is_file():
+        raise CaseError(f"{where}.file = {entry['file']!r}: no such file (looked in {DATA_DIR})")
+    try:
+        read_csv(p, required=DATA_COLUMNS[entry["kind"]])
+    except (ValueError, OSError, UnicodeDecodeError) as e:
+        raise CaseError(f"{where}.file = {entry['file']!r} (kind {entry['kind']!r}, needs "
+                        f"columns {', '.join(DATA_COLUMNS[entry['kind']])}): {e}") from None
+    if entry["kind"] == "front" and "a" not in entry:
+        raise CaseError(f"{where}: kind 'front' needs a (the column width that scales T and Z)")
 
 
 def _merge(defaults: dict, case: dict, path) -> dict:
@@ -185,6 +207,7 @@ def _validate(s: dict, path) -> None:
         if d["kind"] not in DATA_KINDS:
             raise CaseError(f"{path}: outputs.data[{k}].kind = {d['kind']!r}; allowed: "
                             f"{', '.join(DATA_KINDS)}")
+        _check_data_file(d, f"{path}: outputs.data[{k}]")
         data.append(d)
     o["data"] = data
 

@@ -207,3 +207,35 @@ def test_calibrate_bad_input_exits_2(tmp_path, args, message):
     assert lines[-1].startswith("jisph: error:") and message in lines[-1]
     assert "Traceback" not in r.stderr
     assert not out.exists()
+
+
+FLUID = "[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[geometry]\nx_strat = 1.0\n", "unknown key geometry.x_strat"),
+    ("[geometry]\nwall_height = 'tall'\n", "wall_height = 'tall': expected a number"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 2.0, level = 0.2}]\n", "inside the channel"),
+    (FLUID + "bed = [{shape = 'rectangle', x0 = 0.2, x1 = 0.3, height = 0.1}]\n", "obstacle"),
+    (FLUID + "bed = [{shape = 'polyline', points = [[0.2, 0.0], [0.1, 0.1], [0.3, 0.0]]}]\n",
+     "function of x"),
+    (FLUID + "[outputs]\ndata = [{file = 'martin_moyce_1952_surge_front.csv', kind = 'level'}]\n",
+     "missing column(s) ['t_s', 'x_m', 'h_m']"),
+    (FLUID + "[outputs]\ndata = [{file = 'nosuch.csv', kind = 'level'}]\n", "no such file"),
+    (FLUID + "[run]\nt_end = -1.0\n", "run.t_end = -1.0; allowed: an end time > 0"),
+    (FLUID + "[resolution]\ndr = 0.0\n", "resolution.dr = 0.0; allowed: a spacing > 0"),
+])
+def test_bad_case_files_exit_2_and_write_nothing(tmp_path, text, message):
+    """Every bad case file: exit 2, one line naming the key (or file), the value and what is
+    allowed, before anything is written."""
+    case = tmp_path / "bad.toml"
+    case.write_text(text)
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "keep.txt").write_text("earlier results")
+    r = jisph("run", str(case), "--out", str(out), "--quiet", "--force")
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1].startswith("jisph: error:") and message in lines[-1], r.stderr
+    assert "Traceback" not in r.stderr
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]  # untouched, even with --force
