@@ -30,14 +30,17 @@ def _sound(r):
 
 def test_still_tank_energy_stays_small(still):
     """1 s of still water: kinetic energy below 1e-4 M g H (measured 3.9e-5 at 1 s, and
-    growing: the 20 s run of the benchmark shows whether it stays bounded)."""
+    growing). Over 20 s (benchmarks/results/stress.json) it does not blow up but bursts to
+    5.1e-3 M g H (v_max 0.26 sqrt(g H)) at about 6 s: still water is not still (issue 2)."""
     _sound(still)
     assert still["ke_max_over_MgH"] < 1e-4
 
 
 def test_jittered_still_tank_relaxes(jitter):
-    """Positions jittered by up to 0.2 dr: the released energy (measured peak 6.2e-4 M g H
-    at 0.1 s) decays rather than grows (measured 1.8e-4 at 1 s)."""
+    """Positions jittered by up to 0.2 dr: over the first second the released energy
+    (measured peak 6.2e-4 M g H at 0.1 s) decays (1.8e-4 at 1 s). Not beyond: over 5 s
+    (benchmarks/results/stress.json) it grows again to 1.0e-3 with the surface-corner swirls
+    of the unjittered tank."""
     _sound(jitter)
     ke = np.asarray(jitter["ke_over_MgH"])
     assert ke.max() < 1e-3
