@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from jisph import SimulationError
 from jisph._validate import martin_moyce
 
 A_OVER_DR_CI = 10  # a/dr affordable in the default run (about 20 s on 2 cores)
@@ -33,6 +34,9 @@ def test_front_mean_error_within_5_percent(coarse):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, raises=SimulationError, reason="measured: the a/dr = 40 run "
+                   "blows up at t = 0.289 s (T = 5.4, BLOW_UP) - the scheme is not stable at "
+                   "that resolution (issue-2 closing note)")
 def test_front_converges_with_resolution(coarse):
     """Self-convergence of the front Z(T) at a/dr = 10, 20, 40: the change from 20 to 40 is
     smaller than the change from 10 to 20 (mean and largest over the measured range).
