@@ -61,7 +61,8 @@ from ._state import ParticleState, Params
 from ._step import make_step
 
 PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
-HISTORY_KEYS = ("time", "dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "lost")
+HISTORY_KEYS = ("time", "dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "lost",
+                "guarded")
 
 
 class MemberStoppedWarning(UserWarning):

@@ -194,6 +194,23 @@ def bed_elevation(polyline, x):
     return out
 
 
+def _guard_polyline(case, bed):
+    """`SceneConfig.bed_guard` of a channel: its bed surface between the end walls (a function
+    of x), the back-wall face and the end-wall face (None for an open end)."""
+    from ._cases import CaseError
+
+    g = case["geometry"]
+    pts = [(float(a), float(b)) for a, b in bed if g["x_start"] < a < g["x_end"]]
+    pts = [(g["x_start"], float(bed_elevation(bed, np.array([g["x_start"] + 1e-12]))[0]))] + pts
+    pts.append((g["x_end"], float(bed_elevation(bed, np.array([g["x_end"] - 1e-12]))[0])))
+    xs = [p[0] for p in pts]
+    if any(b <= a for a, b in zip(xs, xs[1:])):
+        raise CaseError(f"{case.path}: solver.bed_guard needs a bed that is a function of x "
+                        "(no rectangular obstacles)")
+    return (tuple(xs), tuple(p[1] for p in pts), float(g["x_start"]),
+            float(g["x_end"]) if g["closed_end"] else None)
+
+
 def channel_scene(case) -> Scene:
     """The `Scene` of a declarative case (see `cases/defaults.toml`)."""
     from ._cases import CaseError
@@ -231,6 +248,8 @@ def channel_scene(case) -> Scene:
         pts.append(kept)
     geom = geo.build([bed], np.concatenate(pts), dr)
     solver = dict(case["solver"])
+    if solver.pop("bed_guard", False):
+        solver["bed_guard"] = _guard_polyline(case, bed)
     depth = max(f["level"] for f in g["fluid"])
     try:
         probe = SceneConfig(dr=dr, **solver)

@@ -41,6 +41,10 @@ class ConvergenceWarning(UserWarning):
     """A pressure solve stopped at its iteration limit."""
 
 
+class GuardWarning(UserWarning):
+    """Fluid particles crossed the bed surface or an end-wall face and were put back."""
+
+
 class LostWarning(UserWarning):
     """Fluid particles left the domain box and were removed (and counted)."""
 
@@ -58,14 +62,14 @@ def make_chunk(step, n_steps: int, remat: bool = False):
         tiny = 16 * jnp.finfo(dtype).eps * jnp.maximum(1.0, jnp.abs(t_target))
         zero = StepInfo(jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
                         jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
-                        jnp.asarray(False))
+                        jnp.zeros((), jnp.int32), jnp.asarray(False))
 
         def run(carry):
             (new, nl, code), info = step(carry, params, t_target)
             bad = (code & STOP) != 0
             kept = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), carry[0], new)
             info = StepInfo(info.dt, info.cg_iterations, info.cg_residual, info.v_max,
-                            info.n_surface, info.lost, ~bad)
+                            info.n_surface, info.lost, info.guarded, ~bad)
             return (kept, nl, code), info
 
         def body(carry, _):
@@ -129,7 +133,7 @@ class Simulation:
         self.reallocations: list = []
         self.cg_failures = 0
         self.history: dict = {k: [] for k in ("time", "dt", "cg_iterations", "cg_residual",
-                                               "v_max", "n_surface", "lost")}
+                                               "v_max", "n_surface", "lost", "guarded")}
         self.wall_time = 0.0
         self._compiled: dict = {}
 
@@ -244,8 +248,13 @@ class Simulation:
         # times at the end of each taken step
         self.history["time"].extend((t_end + np.cumsum(dt)).tolist())
         self.history["dt"].extend(dt.tolist())
-        for k in ("cg_iterations", "cg_residual", "v_max", "n_surface", "lost"):
+        for k in ("cg_iterations", "cg_residual", "v_max", "n_surface", "lost", "guarded"):
             self.history[k].extend(np.asarray(getattr(infos, k))[taken].tolist())
+        g = int(np.sum(np.asarray(infos.guarded)[taken]))
+        if g:
+            warnings.warn(f"before t = {float(self.history['time'][-1]):.5g} s: {g} fluid "
+                          "particle position(s) were put back above the bed or inside an end "
+                          "wall (SceneConfig.bed_guard)", GuardWarning, stacklevel=3)
 
     @property
     def lost(self) -> int:

@@ -102,6 +102,15 @@ class SceneConfig:
         covers; a larger one stops the run (STEP_TOO_LARGE).
       skin: jax-md dr_threshold in dr.
       dt_max: upper bound of Δt (s), or None.
+      projection_stabilisation: ε ≥ 0; with laplacian="projection" the PPE operator becomes
+        D∘G + ε ρ0³ L (L of eq. 8), which damps D∘G's particle-scale null modes (measured in a
+        still tank: CG 20-35 iterations instead of about 220; surface-corner swirls remain).
+      bed_guard: ``(xs, ys, x_lo, x_hi)``: the bed surface as a polyline that is a function of
+        x, and the end-wall faces (x_hi None for an open end). After the correction a fluid
+        particle found below the bed surface or beyond an end-wall face is put back onto it
+        and loses its velocity into the wall; counted per step (StepInfo.guarded) and warned
+        about (not in the paper; a safeguard, like wall_guard, against particles that slip
+        between the wall particles of a slope: measured on the sill's lee slope).
     """
 
     dr: float
@@ -125,6 +134,7 @@ class SceneConfig:
     skin: float = 0.6
     dt_max: Optional[float] = None
     projection_stabilisation: float = 0.0
+    bed_guard: Optional[tuple] = None
 
     def __post_init__(self):
         def need(name, value, allowed):
@@ -170,12 +180,13 @@ class StepInfo:
     v_max: jax.Array
     n_surface: jax.Array
     lost: jax.Array  # fluid particles removed this step because they left the box
+    guarded: jax.Array  # fluid particles put back above the bed / inside the end walls
     taken: jax.Array  # False for the no-op steps after the chunk reached its target time
 
 
 jax.tree_util.register_dataclass(
     StepInfo, data_fields=["dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "lost",
-                           "taken"], meta_fields=[])
+                           "guarded", "taken"], meta_fields=[])
 
 
 def surface_weight(rho_star, rho_ref, params: Params, rule: str):
@@ -262,6 +273,11 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
                 u_new = _wall_guard(pr, u_new, state.kind, fluid, 0.5 * dr)
             x_new = jnp.where(fluid[:, None], x + 0.5 * (u_new + u) * dt, x)  # (21)
 
+        guarded = jnp.zeros((), jnp.int32)
+        if config.bed_guard is not None:
+            with jax.named_scope("bed_guard"):
+                x_new, u_new, guarded = _bed_guard(config.bed_guard, x_new, u_new, fluid, dr)
+
         if config.shifting:
             with jax.named_scope("shift"):
                 grad_c = ops.concentration_gradient(pr, m, rho_op, h, dr)
@@ -321,12 +337,38 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         )
         info_out = StepInfo(dt, info.iterations, info.residual, v_max,
                             jnp.sum((s < 0.5) & fluid).astype(jnp.int32),
-                            jnp.sum(lost).astype(jnp.int32), jnp.asarray(True))
+                            jnp.sum(lost).astype(jnp.int32), guarded, jnp.asarray(True))
         return (new, nbrs, code), info_out
 
     return step
 
 
+
+
+def _bed_guard(guard, x, u, fluid, dr):
+    """Put fluid below the bed surface back onto it (vertically, the bed being a function of
+    x) and beyond an end-wall face back to it; remove the velocity into the wall there."""
+    xs, ys, x_lo, x_hi = guard
+    px = jnp.asarray(xs, x.dtype)
+    py = jnp.asarray(ys, x.dtype)
+    yb = jnp.interp(x[:, 0], px, py)
+    k = jnp.clip(jnp.searchsorted(px, x[:, 0]) - 1, 0, px.shape[0] - 2)
+    slope = (py[k + 1] - py[k]) / (px[k + 1] - px[k])
+    n = jnp.stack([-slope, jnp.ones_like(slope)], 1) / jnp.sqrt(1.0 + slope**2)[:, None]
+    below = fluid & (x[:, 1] < yb)
+    vn = jnp.sum(u * n, axis=1)
+    u = jnp.where((below & (vn < 0))[:, None], u - vn[:, None] * n, u)
+    x = x.at[:, 1].set(jnp.where(below, yb + 1e-3 * dr, x[:, 1]))
+    left = fluid & (x[:, 0] < x_lo)
+    x = x.at[:, 0].set(jnp.where(left, x_lo + 1e-3 * dr, x[:, 0]))
+    u = u.at[:, 0].set(jnp.where(left, jnp.maximum(u[:, 0], 0.0), u[:, 0]))
+    hit = below | left
+    if x_hi is not None:
+        right = fluid & (x[:, 0] > x_hi)
+        x = x.at[:, 0].set(jnp.where(right, x_hi - 1e-3 * dr, x[:, 0]))
+        u = u.at[:, 0].set(jnp.where(right, jnp.minimum(u[:, 0], 0.0), u[:, 0]))
+        hit = hit | right
+    return x, u, jnp.sum(hit).astype(jnp.int32)
 
 
 def _wall_guard(pr, u, kind, fluid, d_min):

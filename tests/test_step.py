@@ -133,3 +133,25 @@ def test_time_step_rule(tank_run):
     expected = float(scene.params.cfl) * scene.config.dr / float(scene.params.u_ref)
     np.testing.assert_allclose(dt[1:-1], expected, rtol=1e-9)
     assert math.isclose(sum(sim.history["dt"]), 0.1, rel_tol=1e-12)
+
+
+def test_bed_guard_puts_back_and_counts():
+    """A fluid particle below a sloped bed is put back onto its surface without velocity into
+    the bed; one beyond an end-wall face is put back inside; both are counted; a particle
+    above the bed and a wall particle are untouched."""
+    from jisph._step import _bed_guard
+
+    guard = ((0.0, 1.0, 2.0), (0.0, 0.1, 0.0), 0.0, 2.0)
+    x = jnp.array([[0.5, 0.0], [-0.01, 0.3], [2.02, 0.3], [1.5, 0.2], [0.5, -0.02]])
+    u = jnp.array([[0.0, -1.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, -1.0]])
+    fluid = jnp.array([True, True, True, True, False])
+    xn, un, n = _bed_guard(guard, x, u, fluid, 0.01)
+    xn, un = np.asarray(xn), np.asarray(un)
+    assert int(n) == 3
+    assert xn[0, 1] == pytest.approx(0.05, abs=1e-4)  # onto the slope y = 0.1 x
+    normal = np.array([-0.1, 1.0]) / math.sqrt(1.01)
+    assert un[0] @ normal == pytest.approx(0.0, abs=1e-12)  # nothing left into the bed
+    assert xn[1, 0] >= 0.0 and un[1, 0] == 0.0
+    assert xn[2, 0] <= 2.0 and un[2, 0] == 0.0
+    np.testing.assert_array_equal(xn[3:], np.asarray(x[3:]))  # above the bed; a wall particle
+    np.testing.assert_array_equal(un[3:], np.asarray(u[3:]))
