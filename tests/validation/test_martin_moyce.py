@@ -35,8 +35,10 @@ def test_front_mean_error_within_5_percent(coarse):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, raises=SimulationError, reason="measured: the a/dr = 40 run "
-                   "blows up at t = 0.289 s (T = 5.4, BLOW_UP) - the scheme is not stable at "
-                   "that resolution (issue-2 closing note)")
+                   "blows up at t = 0.289 s (T = 5.4, BLOW_UP). With negative pressures clamped "
+                   "it runs, but does not converge either: |Z20 - Z10| mean 0.171 a, max 0.28 a; "
+                   "|Z40 - Z20| mean 0.172 a, max 0.45 a (the leading particle runs ahead more "
+                   "at every refinement; issue-2 closing note)")
 def test_front_converges_with_resolution(coarse):
     """Self-convergence of the front Z(T) at a/dr = 10, 20, 40: the change from 20 to 40 is
     smaller than the change from 10 to 20 (mean and largest over the measured range).
