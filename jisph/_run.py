@@ -285,8 +285,7 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     k_start = 0
     if run_dir is not None:
         frames = _Frames(run_dir, case)
-        if frame0 is None:
-            write_case_file(case, frames.dir.path)
+        write_case_file(case, frames.dir.path)  # on resume: the (possibly extended) t_end
     if frame0 is not None:
         k_start, wall0 = _restore(frame0, sim, samples, snaps, frames, times)
     frame_at = _frame_indices(times, case["run"]["frame_interval"])
