@@ -246,8 +246,11 @@ def _plot(args):
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     written = plot_result(result, out)
-    if len(result.frames) >= 2 and not args.no_animation:
-        written.append(animate(out).name)
+    if not args.no_animation:
+        try:
+            written.append(animate(out).name)
+        except ValueError as e:  # fewer than two complete frames
+            print(f"jisph: no animation: {e}", file=sys.stderr)
     print(f"{out}: " + ", ".join(written))
     return 0
 

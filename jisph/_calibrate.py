@@ -112,6 +112,7 @@ from . import _kernels as K
 from . import _neighbors as nb
 from ._results import FATAL, RECOVERABLE, Code, describe
 from ._state import Kind, Params
+from ._validate import overturned  # noqa: F401  (public here too)
 from ._step import SceneConfig, initial_state, make_step, surface_weight
 
 CHECKPOINTS = ("none", "step", "sqrt")
@@ -914,18 +915,6 @@ def spheric_test5(dr=0.0095, params=None, geometry=None, **config_kw):
     return Scene(config, spec, geom, params, initial_state(geom, params, config), info=info)
 
 
-def overturned(x):
-    """Mask of the points of a digitised profile polyline that lie in an x-range the polyline
-    covers more than once (an overturning front or jet)."""
-    x = np.asarray(x, float)
-    lo, hi = np.minimum(x[:-1], x[1:]), np.maximum(x[:-1], x[1:])
-    cover = np.array([np.sum((lo <= xi) & (xi <= hi)) for xi in x])
-    # an interior point of a single-valued polyline lies on two segments (its own joints)
-    ends = np.zeros(len(x), bool)
-    ends[[0, -1]] = True
-    return cover > np.where(ends, 1, 2)
-
-
 def spheric_test5_data(snapshots=None, drop_overturned=True):
     """The measured SPHERIC Test 5 profiles as points ``dict(t, x, level, k)`` in s and m.
 
@@ -955,31 +944,18 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
     `_validate.compare`: t ≤ t_end (and the entry's t_max), x inside the channel (and ≤
     x_max), "level" depths > 2 dr; overturned parts of digitised profiles are dropped (the
     smooth level is a depth). Raises ValueError naming the case when nothing is left."""
-    from ._data import read_csv
+    from ._validate import data_points
 
     t_end = case.t_end if t_end is None else float(t_end)
-    g = case["geometry"]
     ts, xs, ys, src = [], [], [], []
     for entry in case["outputs"]["data"]:
-        kind, name = entry["kind"], entry["file"]
-        if kind == "level":
-            d = read_csv(name, required=("t_s", "x_m", "h_m"))
-            t, x, y = d["t_s"], d["x_m"], d["h_m"]
-            keep = (y > 2 * case.dr) & (t <= min(entry.get("t_max", np.inf), t_end) + 1e-12)
-            keep &= (x >= g["x_start"]) & (x <= min(g["x_end"], entry.get("x_max", np.inf)))
-        elif kind == "profiles":
-            d = read_csv(name, required=("t_s", "x_cm", "y_cm"))
-            t, x, y = d["t_s"], d["x_cm"] / 100.0, d["y_cm"] / 100.0
-            keep = (t <= t_end + 1e-12) & (x >= g["x_start"]) & (x <= g["x_end"])
-            for tt in np.unique(t):
-                m = np.flatnonzero(t == tt)
-                keep[m] &= ~overturned(x[m])
-        else:
+        if entry["kind"] not in ("level", "profiles"):
             continue
-        ts.append(t[keep])
-        xs.append(x[keep])
-        ys.append(y[keep])
-        src += [name] * int(keep.sum())
+        t, x, y = data_points(case, entry, t_end, drop_overturned=True)
+        ts.append(t)
+        xs.append(x)
+        ys.append(y)
+        src += [entry["file"]] * len(t)
     n = sum(len(v) for v in ts)
     if n == 0:
         kinds = sorted({e["kind"] for e in case["outputs"]["data"]}) or ["none"]

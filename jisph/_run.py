@@ -392,9 +392,9 @@ def _restore(frame, sim, samples, snaps, frames, times):
 
 def load_result(run_dir) -> Result:
     """The `Result` of a run directory, from its ``case.json`` and newest complete frame
-    (samples, snapshots and the final state; `simulation` is None, `error` the stop message
+    (samples and snapshots; `simulation` is None, `error` the stop message
     as a string when the run stopped). Used by ``jisph plot``."""
-    from ._output import RunDirectory, state_from_arrays
+    from ._output import RunDirectory
 
     rd = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
     case = read_case_file(rd.path)
@@ -410,12 +410,9 @@ def load_result(run_dir) -> Result:
     smp = {k: a[f"sample_{k}"] for k in _SAMPLES}
     snaps = {float(t): {f: a[f"snap{j}_{f}"] for f in _SNAP_FIELDS}
              for j, t in enumerate(meta["snapshot_times"])}
-    res = Result(case=case, scene=scene, simulation=None, t=smp["t"],
+    return Result(case=case, scene=scene, simulation=None, t=smp["t"],
                  x=np.linspace(g["x_start"], g["x_end"], n_grid + 1), levels=smp["levels"],
                  stations=stations,
                  station_levels=smp["station_levels"].reshape(len(smp["t"]), len(stations)),
                  front=smp["front"], outflow=smp["outflow"], lost=smp["lost"], snapshots=snaps,
                  error=meta.get("stopped"), wall_time=float(meta["wall_time"]))
-    res.final_state = state_from_arrays(a)
-    res.frames = [(float(t), rd.path / name) for t, name in meta["frames"]]
-    return res

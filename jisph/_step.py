@@ -160,6 +160,9 @@ class SceneConfig:
         for name in ("dr", "cg_rtol", "max_step_displacement", "skin"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"SceneConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not float(self.projection_stabilisation) >= 0:
+            raise ValueError("SceneConfig.projection_stabilisation must be >= 0, got "
+                             f"{self.projection_stabilisation!r}")
         if self.open_end_x is not None and self.park is None:
             raise ValueError("SceneConfig.park is required when open_end_x is set")
         if int(self.cg_maxiter) < 1:

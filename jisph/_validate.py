@@ -61,6 +61,45 @@ def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, c
     return out
 
 
+def overturned(x):
+    """Mask of the points of a digitised profile polyline that lie in an x-range the polyline
+    covers more than once (an overturning front or jet)."""
+    x = np.asarray(x, float)
+    lo, hi = np.minimum(x[:-1], x[1:]), np.maximum(x[:-1], x[1:])
+    cover = np.array([np.sum((lo <= xi) & (xi <= hi)) for xi in x])
+    # an interior point of a single-valued polyline lies on two segments (its own joints)
+    ends = np.zeros(len(x), bool)
+    ends[[0, -1]] = True
+    return cover > np.where(ends, 1, 2)
+
+
+def data_points(case, entry: dict, t_end: float, drop_overturned: bool = False):
+    """``(t, x, measured level)`` (s, m, m) of a "level" or "profiles" data entry of `case`,
+    selected as every comparison and calibration uses them: t ≤ t_end (and the entry's t_max),
+    x inside the channel (and ≤ x_max); "level" only depths h > 2 dr, which the particles
+    resolve (eq. 22 divides by h); optionally without the overturned parts of each digitised
+    profile (`overturned`)."""
+    g = case["geometry"]
+    x_hi = min(g["x_end"], entry.get("x_max", np.inf))
+    t_hi = min(entry.get("t_max", np.inf), t_end) + 1e-12
+    if entry["kind"] == "level":
+        d = read_csv(entry["file"], required=("t_s", "x_m", "h_m"))
+        t, x, y = d["t_s"], d["x_m"], d["h_m"]
+        keep = y > 2 * case.dr
+    elif entry["kind"] == "profiles":
+        d = read_csv(entry["file"], required=("t_s", "x_cm", "y_cm"))
+        t, x, y = d["t_s"], d["x_cm"] / 100.0, d["y_cm"] / 100.0
+        keep = np.ones(len(t), bool)
+        if drop_overturned:
+            for tt in np.unique(t):
+                m = np.flatnonzero(t == tt)
+                keep[m] &= ~overturned(x[m])
+    else:
+        raise ValueError(f"data kind {entry['kind']!r} has no level points")
+    keep &= (t <= t_hi) & (x >= g["x_start"]) & (x <= x_hi)
+    return t[keep], x[keep], y[keep]
+
+
 def compare(result) -> list:
     """Eq. (22) against every data set the case lists in ``[outputs] data``.
 
@@ -76,15 +115,7 @@ def compare(result) -> list:
     t_run = result.t[-1]
     for entry in case["outputs"]["data"]:
         kind, name = entry["kind"], entry["file"]
-        if kind == "level":
-            d = read_csv(name, required=("t_s", "x_m", "h_m"))
-            t, x, meas = d["t_s"], d["x_m"], d["h_m"]
-            # eq. (22) divides by the depth: only depths the particles resolve (> 2 dr)
-            keep = (meas > 2 * case.dr) & (t <= min(entry.get("t_max", np.inf), t_run) + 1e-12)
-            keep &= (x >= result.x[0]) & (x <= min(result.x[-1], entry.get("x_max", np.inf)))
-            t, x, meas = t[keep], x[keep], meas[keep]
-            comp = result.level(x, t)
-        elif kind == "front":
+        if kind == "front":
             d = read_csv(name, required=("T", "Z"))
             a = entry["a"]
             scale = math.sqrt(2 * 9.81 / a)
@@ -95,11 +126,8 @@ def compare(result) -> list:
             t, meas = t[keep], d["Z"][keep]
             x = meas * a
             comp = (np.interp(t, result.t, result.front) - x0) / a
-        else:
-            d = read_csv(name, required=("t_s", "x_cm", "y_cm"))
-            t, x, meas = d["t_s"], d["x_cm"] / 100.0, d["y_cm"] / 100.0
-            keep = (t <= t_run + 1e-12) & (x >= result.x[0]) & (x <= result.x[-1])
-            t, x, meas = t[keep], x[keep], meas[keep]
+        else:  # "level", "profiles"
+            t, x, meas = data_points(case, entry, t_run)
             comp = result.level(x, t)
         err = relative_error(comp, meas)
         out.append(dict(name=name, kind=kind, n=int(len(err)),
