@@ -12,8 +12,10 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._calibrate import CalibrationResult, Objective, calibrate  # noqa: E402
 from ._cases import Case, CaseError, available_cases, load_case  # noqa: E402
 from ._ensemble import EnsembleResult, params_grid, simulate_batch, stack_params  # noqa: E402
+from ._experiments import SceneBatch, stack_scenes  # noqa: E402
 from ._geometry import Geometry  # noqa: E402
 from ._neighbors import NeighborSpec  # noqa: E402
 from ._pressure import PPESystem, SolveInfo, dense_solve, make_cg_solve  # noqa: E402
@@ -28,9 +30,9 @@ from ._step import SceneConfig, StepInfo, initial_state, make_step  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "Case", "CaseError", "EnsembleResult", "Result", "available_cases", "compare", "load_case",
-    "load_result",
-    "params_grid", "simulate", "simulate_batch", "stack_params",
+    "CalibrationResult", "Case", "CaseError", "EnsembleResult", "Objective", "Result",
+    "SceneBatch", "available_cases", "calibrate", "compare", "load_case", "load_result",
+    "params_grid", "simulate", "simulate_batch", "stack_params", "stack_scenes",
     "CapacityWarning", "Code", "ConvergenceWarning", "LostWarning", "Geometry", "Kind",
     "NeighborSpec",
     "PPESystem", "Params", "ParticleState", "Scene", "SceneConfig", "Simulation",

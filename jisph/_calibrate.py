@@ -373,6 +373,15 @@ class Rollout:
         """``(levels[M], RolloutInfo)``: pure, jit- and grad-able in `params`."""
         state = self.state if state is None else state
         nbrs = self.nbrs if nbrs is None else nbrs
+        (bx, bw), info = self.trajectory(params, state, nbrs)
+        slot = jnp.asarray(self.slot)
+        xq = jnp.asarray(self.x_obs, state.position.dtype)
+        return self.gauge.level(xq, bx[slot], bw[slot]), info
+
+    def trajectory(self, params: Params, state, nbrs):
+        """``((x[S+1, F], w[S+1, F]), RolloutInfo)``: the x of the particles of
+        `fluid_index` and their weights (1 active, 0 left) at each of the S observation
+        times (slot S is scratch), for the gauge. Pure, vmap- and grad-able."""
         dtype = state.position.dtype
         step = self._step
         fidx = jnp.asarray(self.fluid_index)
@@ -453,13 +462,9 @@ class Rollout:
             (core, buf), diag = lax.scan(segment, (core0, buf0), shaped)
             diag = tuple(d.reshape((-1,))[: self.n_steps] for d in diag)
 
-        bx, bw = buf
-        slot = jnp.asarray(self.slot)
-        xq = jnp.asarray(self.x_obs, dtype)
-        lv = self.gauge.level(xq, bx[slot], bw[slot])
         st_end, _, code, _ = core
         info = RolloutInfo(code, dts, diag[0], diag[1], diag[2], diag[3], diag[4], st_end.time)
-        return lv, info
+        return buf, info
 
     __call__ = levels
 
@@ -606,7 +611,22 @@ class Objective:
     def __init__(self, scene_or_case, data, params0: Optional[Params] = None,
                  parameters: Sequence[str] = ("beta", "mu"), bounds: Optional[dict] = None,
                  checkpoint: str = "sqrt", weights=None, rollout_kwargs: Optional[dict] = None):
-        scene = _resolve(scene_or_case)
+        multi = isinstance(scene_or_case, (list, tuple)) or hasattr(scene_or_case, "scenes")
+        if multi:  # several experiments: one BatchRollout (`_experiments`)
+            from ._experiments import SceneBatch, stack_scenes
+
+            batch = (scene_or_case if isinstance(scene_or_case, SceneBatch)
+                     else stack_scenes([_resolve(s) for s in scene_or_case]))
+            if not isinstance(data, (list, tuple)) or len(data) != batch.n:
+                raise ValueError(f"{batch.n} experiments need a list of {batch.n} data sets "
+                                 f"(one (t, x, level) per experiment), got "
+                                 f"{type(data).__name__}"
+                                 + (f" of {len(data)}" if isinstance(data, (list, tuple))
+                                    else ""))
+            points = [as_points(d) for d in data]
+            scene = batch.scenes[0]
+        else:
+            scene = _resolve(scene_or_case)
         params0 = scene.params if params0 is None else params0
         parameters = tuple(parameters)
         fields = [f.name for f in dataclasses.fields(Params)]
@@ -624,11 +644,22 @@ class Objective:
         bnds.update(bounds or {})
         self.transforms = {n: _Transform(*map(float, bnds.get(n, (-math.inf, math.inf))))
                            for n in parameters}
-        self.t, self.x, self.y = as_points(data)
         self.weights = None if weights is None else np.asarray(weights, float).ravel()
         self.scene, self.params0, self.parameters = scene, params0, parameters
-        self.rollout = Rollout(scene, self.t, self.x, checkpoint=checkpoint, params=params0,
-                               **(rollout_kwargs or {}))
+        if multi:
+            from ._experiments import BatchRollout
+
+            self.t, self.x, self.y = (np.concatenate(v) for v in zip(*points))
+            self.rollout = BatchRollout(batch, [(t, x) for t, x, _ in points],
+                                        shared=parameters, checkpoint=checkpoint,
+                                        **(rollout_kwargs or {}))
+        else:
+            self.t, self.x, self.y = as_points(data)
+            self.rollout = Rollout(scene, self.t, self.x, checkpoint=checkpoint,
+                                   params=params0, **(rollout_kwargs or {}))
+        if self.weights is not None and self.weights.shape != self.y.shape:
+            raise ValueError(f"weights has {self.weights.size} entries for {self.y.size} "
+                             "data points")
         ro, dtype = self.rollout, self.rollout.dtype
         y = jnp.asarray(self.y, dtype)
         wt = jnp.ones_like(y) if weights is None else jnp.asarray(self.weights, dtype)
@@ -851,8 +882,13 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
     """Calibrate `parameters` of `Params` by gradient against measured levels.
 
     Args:
-      scene_or_case: a `Scene`, or a case name ("spheric_test5").
-      data: measured points ``(t[M] s, x[M] m, level[M] m)`` (see `as_points`).
+      scene_or_case: a `Scene`, or a case name ("spheric_test5"); or several experiments
+        calibrated at once: a list of scenes sharing one `SceneConfig` (or a `SceneBatch`),
+        run as one vmapped rollout (`_experiments.BatchRollout`; sharded over the local
+        devices when there are several). The calibrated parameters are shared; every other
+        `Params` field stays each experiment's own. The loss pools all their points.
+      data: measured points ``(t[M] s, x[M] m, level[M] m)`` (see `as_points`); for
+        several experiments a list with one such triple per experiment.
       params0: start values (default: the scene's params). The scene must use the smooth
         surface rule if "beta" is calibrated: with the hard rule (11) d(loss)/dβ = 0 almost
         everywhere, and this raises ValueError.

@@ -253,6 +253,39 @@ def _synced_update(update_fn, skin: float):
     return update
 
 
+def member_lists(spec, pos, live, min_capacity=0, min_cell_capacity=0) -> list:
+    """One jax-md list per member of the positions ``pos[B, N, 2]``, allocated on the host.
+
+    Only the members in `live` are allocated; the others (stopped, padding) never use their
+    list and get a live member's.
+    """
+    lists = {i: nb.allocate(spec, jnp.asarray(pos[i]), min_capacity=min_capacity,
+                            min_cell_capacity=min_cell_capacity) for i in live}
+    return [lists.get(i, lists[live[0]]) for i in range(len(pos))]
+
+
+def stack_lists(lists, n: int, sync_skin: Optional[float] = None):
+    """Stack per-member jax-md lists into one list pytree ``[B, ...]``, padded to common
+    capacities.
+
+    The static fields (update and cell-list functions, capacities) come from the first list;
+    the functions depend on the spec only. With `sync_skin` the update is `_synced_update`
+    (members rebuild together; to be called under a vmap with axis name `MEMBERS`).
+    """
+    k = max(int(nl.idx.shape[1]) for nl in lists)
+    cells = max(int(nl.cell_list_capacity) for nl in lists)
+    idx = [jnp.pad(nl.idx, ((0, 0), (0, k - nl.idx.shape[1])), constant_values=n)
+           for nl in lists]
+    update_fn = lists[0].update_fn
+    if sync_skin is not None:
+        update_fn = _synced_update(update_fn, sync_skin)
+    return dataclasses.replace(
+        lists[0], idx=jnp.stack(idx),
+        reference_position=jnp.stack([nl.reference_position for nl in lists]),
+        error=_tree_stack([nl.error for nl in lists]),
+        max_occupancy=k, cell_list_capacity=cells, update_fn=update_fn)
+
+
 def _describe_member(params: Params, i: int, varying: Sequence[str]) -> str:
     vals = ", ".join(f"{f} = {float(getattr(params, f)[i]):.6g}" for f in varying)
     return f"member {i}" + (f" ({vals})" if vals else "")
@@ -393,33 +426,12 @@ class Ensemble:
 
     def _first_lists(self, pos, min_capacity=0, min_cell_capacity=0):
         live = [i for i in range(self.n_padded) if not self.stopped[i]] or [0]
-        lists = {}
-        for i in live:
-            lists[i] = nb.allocate(self.spec, jnp.asarray(pos[i]), min_capacity=min_capacity,
-                                   min_cell_capacity=min_cell_capacity)
-        # frozen members (stopped, padding) never use their list: give them a live one's
-        return [lists.get(i, lists[live[0]]) for i in range(self.n_padded)]
+        return member_lists(self.spec, pos, live, min_capacity, min_cell_capacity)
 
     def _lists(self, pos, min_capacity=0, min_cell_capacity=0, first=None):
-        """One jax-md list per member, padded to common capacities and stacked ``[B, ...]``.
-
-        The static fields (update and cell-list functions, capacities) come from one member's
-        list so that the stacked list is one pytree; the functions depend on the spec only.
-        """
         lists = first or self._first_lists(pos, min_capacity, min_cell_capacity)
-        k = max(int(nl.idx.shape[1]) for nl in lists)
-        cells = max(int(nl.cell_list_capacity) for nl in lists)
-        n = int(pos.shape[1])
-        idx = [jnp.pad(nl.idx, ((0, 0), (0, k - nl.idx.shape[1])), constant_values=n)
-               for nl in lists]
-        update_fn = lists[0].update_fn
-        if self.sync_rebuild:
-            update_fn = _synced_update(update_fn, self.spec.skin)
-        return dataclasses.replace(
-            lists[0], idx=jnp.stack(idx),
-            reference_position=jnp.stack([nl.reference_position for nl in lists]),
-            error=_tree_stack([nl.error for nl in lists]),
-            max_occupancy=k, cell_list_capacity=cells, update_fn=update_fn)
+        return stack_lists(lists, int(pos.shape[1]), self.spec.skin if self.sync_rebuild
+                           else None)
 
     def _place(self):
         if self.sharding is None:
@@ -626,15 +638,19 @@ class Ensemble:
             cg_failures=self.cg_failures.copy())
 
 
-def simulate_batch(scene, params_batch, t_end: float, *, chunk_steps: int = 64,
+def simulate_batch(scene, params_batch=None, t_end: float = None, *, chunk_steps: int = 64,
                    devices: Optional[Sequence] = None, states: Optional[ParticleState] = None,
                    stop_on_error: bool = False, sync_rebuild: bool = True,
                    pair_capacity_factor: float = 1.3, solve=None) -> EnsembleResult:
     """Run every member of `params_batch` on `scene` to `t_end` (s), one compile for all.
 
     Args:
-      scene: a `Scene` (`column_collapse`, `still_tank`, a case).
-      params_batch: `Params` with ``[B]`` leaves (`stack_params`, `params_grid`) or a list.
+      scene: a `Scene` (`column_collapse`, `still_tank`, a case), or several experiments: a
+        list of scenes sharing one `SceneConfig`, or a `SceneBatch` (`stack_scenes`); then
+        member i is experiment i, in the padded layout (``batch.member(i, result.states)``
+        gives its own particles).
+      params_batch: `Params` with ``[B]`` leaves (`stack_params`, `params_grid`) or a list;
+        for several experiments None (default there) runs each with its scene's params.
       t_end: target time, shared by all members.
       chunk_steps: steps per scan chunk (host checks happen between chunks).
       devices: shard the member axis over these devices (default: all local devices when
@@ -645,6 +661,28 @@ def simulate_batch(scene, params_batch, t_end: float, *, chunk_steps: int = 64,
     Returns:
       `EnsembleResult`: final states ``[B, ...]``, per-member history, codes and errors.
     """
+    if t_end is None:
+        raise ValueError("simulate_batch needs t_end (s)")
+    if isinstance(scene, (list, tuple)) or hasattr(scene, "scenes"):
+        # several experiments: one padded layout (`_experiments.stack_scenes`)
+        from ._experiments import SceneBatch, stack_scenes
+
+        batch = scene if isinstance(scene, SceneBatch) else stack_scenes(scene)
+        if states is not None:
+            raise ValueError("simulate_batch over several experiments takes the states of "
+                             "their scenes; do not pass states")
+        params_batch = batch.params if params_batch is None else params_batch
+        if not isinstance(params_batch, Params):
+            params_batch = stack_params(params_batch, batch.config.jdtype)
+        if batch_size(params_batch) != batch.n:
+            raise ValueError(f"{batch_size(params_batch)} parameter sets for {batch.n} "
+                             "experiments")
+        states = batch.state
+        scene = dataclasses.replace(batch.scenes[0], spec=batch.spec,
+                                    state=_take(batch.state, 0))
+    elif params_batch is None:
+        raise ValueError("simulate_batch of one scene needs params_batch (a Params batch or a "
+                         "list of Params)")
     ens = Ensemble(scene, params_batch, chunk_steps=chunk_steps, devices=devices,
                    states=states, stop_on_error=stop_on_error, sync_rebuild=sync_rebuild,
                    pair_capacity_factor=pair_capacity_factor, solve=solve)

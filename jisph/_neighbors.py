@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -32,7 +33,11 @@ MAX_REALLOCATIONS = 6  # per chunk, before the run stops with an error
 
 def _partition():
     # jax-md imports flax, e3nn and more (several seconds): only on paths that simulate.
-    from jax_md import partition, space
+    # Its module code and its cell-list update mix int32/int64 and float32/int64 operands,
+    # which JAX's strict dtype promotion refuses: jax-md always runs under the standard rule
+    # (our own stages are strict-clean, tests/test_portability.py).
+    with jax.numpy_dtype_promotion("standard"):
+        from jax_md import partition, space
 
     return partition, space
 
@@ -84,10 +89,12 @@ def allocate(spec: NeighborSpec, position, min_capacity: int = 0, min_cell_capac
     """
     fns = spec.fns()
     x = spec.shifted(position)
-    nbrs = fns.allocate(x)
+    with jax.numpy_dtype_promotion("standard"):  # jax-md is not strict-clean
+        nbrs = fns.allocate(x)
     k = nbrs.idx.shape[1]
     if k < min_capacity:
-        nbrs = fns.allocate(x, extra_capacity=min_capacity - k)
+        with jax.numpy_dtype_promotion("standard"):
+            nbrs = fns.allocate(x, extra_capacity=min_capacity - k)
     if nbrs.cell_list_capacity is None:
         raise ValueError(
             f"the neighbour search box {spec.box} is smaller than 3 cutoffs ({spec.r_cutoff:.4g}) "
@@ -101,7 +108,8 @@ def allocate(spec: NeighborSpec, position, min_capacity: int = 0, min_cell_capac
 
 def update(spec: NeighborSpec, nbrs, position):
     """Traced update; rebuilds only when a particle moved more than half the skin."""
-    return nbrs.update(spec.shifted(position))
+    with jax.numpy_dtype_promotion("standard"):  # jax-md is not strict-clean (see _partition)
+        return nbrs.update(spec.shifted(position))
 
 
 def error_bits(nbrs):

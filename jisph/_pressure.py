@@ -67,7 +67,7 @@ class PPESystem:
     def diagonal(self):
         """diag(A); the pairs inside one wall-dummy group cancel in Eᵀ L E."""
         other = gather(self.mirror, self.idx) != self.mirror[:, None]
-        d = self.reduce(jnp.sum(self.a * other, axis=1))
+        d = self.reduce(jnp.sum(jnp.where(other, self.a, 0.0), axis=1))
         return self.s**2 * d + (1.0 - self.s**2)
 
 
@@ -121,7 +121,7 @@ class ProjectionSystem:
         own = self.fluid * jnp.sum(jnp.sum(self.g, axis=1) ** 2, axis=-1)
         if self.a is not None:
             other = gather(self.mirror, self.idx) != self.mirror[:, None]
-            own = own + jnp.sum(self.a * other, axis=1)
+            own = own + jnp.sum(jnp.where(other, self.a, 0.0), axis=1)
         return self.reduce(off + own)
 
     def matvec(self, x):

@@ -306,7 +306,8 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
                 active = active & ~left
                 x0, y0, spacing, columns = config.park
                 i = jnp.arange(x.shape[0])
-                slot = jnp.stack([x0 + (i % columns) * spacing, y0 - (i // columns) * spacing], 1)
+                col, row = (i % columns).astype(x.dtype), (i // columns).astype(x.dtype)
+                slot = jnp.stack([x0 + col * spacing, y0 - row * spacing], 1)
                 u_new = jnp.where(left[:, None], 0.0, u_new)
                 x_new = jnp.where(left[:, None], slot.astype(x_new.dtype), x_new)
 
