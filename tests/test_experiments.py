@@ -14,14 +14,13 @@ import subprocess
 import sys
 import textwrap
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jisph
 from jisph import _calibrate as C
-from jisph._experiments import BatchRollout, stack_scenes
+from jisph._experiments import stack_scenes
 from jisph._scenes import list_cutoff
 
 A = 0.05

@@ -6,7 +6,6 @@ last good state."""
 import numpy as np
 import pytest
 
-import jisph
 from benchmarks import stress
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import math
 import os
 import pathlib
 import platform
@@ -426,7 +425,7 @@ def plot(rows, data, path, meta):
         if fc and np.max(np.abs(np.interp(r["front"]["T"], fc["T"], fc["Z"]) -
                                 np.asarray(r["front"]["Z"]))) > 0.02:
             bx.plot(fc["T"], fc["Z"], color=c, ls=":", lw=1.2,
-                    label=f"  (largest connected body)")
+                    label="  (largest connected body)")
     for name, mk in zip(np.unique(data["series"]), ("^", "v")):
         m = data["series"] == name
         bx.plot(data["T"][m], data["Z"][m], mk, color="0.4", mfc="none",
