@@ -172,6 +172,7 @@ def stack_scenes(scenes: Sequence) -> SceneBatch:
             density=jnp.asarray(spread(st.density, rho0)),
             rho_ref=jnp.asarray(spread(st.rho_ref, rho0)), kind=jnp.asarray(kind),
             active=jnp.asarray(active), mirror=jnp.asarray(mirror),
+            normal=jnp.asarray(spread(st.normal, 0.0)),
             time=jnp.asarray(st.time), dt=jnp.asarray(st.dt), step=jnp.asarray(st.step)))
     state = _tree_stack(states)
 

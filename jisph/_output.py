@@ -55,7 +55,7 @@ __all__ = [
 
 STATE_FIELDS = (
     "position", "velocity", "pressure", "density", "rho_ref", "kind", "active", "mirror",
-    "time", "dt", "step",
+    "normal", "time", "dt", "step",
 )
 """Arrays of a `jisph.ParticleState`, in field order: the keys a state file must hold."""
 
@@ -434,7 +434,7 @@ def state_arrays(state) -> dict:
     return {name: np.asarray(getattr(state, name)) for name in STATE_FIELDS}
 
 
-_FLOAT_FIELDS = ("position", "velocity", "pressure", "density", "rho_ref", "time", "dt")
+_FLOAT_FIELDS = ("position", "velocity", "pressure", "density", "rho_ref", "normal", "time", "dt")
 _INT_FIELDS = {"kind": np.int32, "mirror": np.int32, "step": np.int32, "active": np.bool_}
 
 
@@ -455,7 +455,8 @@ def state_from_arrays(arrays: dict, dtype=None):
     if not np.issubdtype(fdtype, np.floating):
         raise ValueError(f"dtype must be a floating type, got {fdtype}")
     n = np.shape(arrays["position"])[0] if np.ndim(arrays["position"]) == 2 else -1
-    shapes = {"position": (n, 2), "velocity": (n, 2), "time": (), "dt": (), "step": ()}
+    shapes = {"position": (n, 2), "velocity": (n, 2), "normal": (n, 2), "time": (), "dt": (),
+              "step": ()}
     values = {}
     for name in STATE_FIELDS:
         a = np.asarray(arrays[name])

@@ -55,6 +55,8 @@ class ParticleState:
         never re-enters).
       mirror: ``[N]`` int32; for a dummy the index of the wall particle whose pressure it copies,
         for every other particle its own index.
+      normal: ``[N, 2]`` unit normal of the wall at a wall or dummy particle, pointing into
+        the solid (mitred at corners); zero for fluid. Used by the wall guard.
       time: ``[]`` simulated time (s).
       dt: ``[]`` time step for the next step, eq. (10) (s).
       step: ``[]`` int32 number of steps taken.
@@ -68,6 +70,7 @@ class ParticleState:
     kind: Array
     active: Array
     mirror: Array
+    normal: Array
     time: Array
     dt: Array
     step: Array

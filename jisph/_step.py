@@ -273,7 +273,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             grad_p = ops.pressure_gradient(pr, m, pressure, rho_op)  # (6)
             u_new = jnp.where(fluid[:, None], u_star - grad_p * dt, 0.0)  # (18), (20)
             if config.wall_guard:
-                u_new = _wall_guard(pr, u_new, state.kind, fluid, 0.5 * dr)
+                u_new = _wall_guard(pr, u_new, state.kind, state.normal, fluid, 0.5 * dr)
             x_new = jnp.where(fluid[:, None], x + 0.5 * (u_new + u) * dt, x)  # (21)
 
         guarded = jnp.zeros((), jnp.int32)
@@ -375,15 +375,25 @@ def _bed_guard(guard, x, u, fluid, dr):
     return x, u, jnp.sum(hit).astype(jnp.int32)
 
 
-def _wall_guard(pr, u, kind, fluid, d_min):
-    """Remove the velocity with which a fluid particle approaches a wall particle nearer than
-    d_min (pairs at the predicted positions)."""
+def _wall_guard(pr, u, kind, normal, fluid, d_min):
+    """Remove the velocity with which a fluid particle moves into the wall: for a fluid
+    particle nearer than d_min to a wall particle (pairs at the predicted positions), the
+    component of its velocity along the outward normal of the nearest such wall particle,
+    where it points into the solid. The tangential velocity is kept.
+
+    (An earlier form removed the approach along each close pair's direction, summed over the
+    pairs: a film particle on a slope, held between two wall particles, lost its velocity
+    towards both and stopped dead; measured: 18 of 168 particles frozen on the 22° slope of
+    tests/data/drain.toml, at exactly zero speed.)
+    """
     wall_j = ops.gather(kind, pr.idx) == Kind.WALL
     close = wall_j & (pr.r2 < d_min * d_min) & (pr.mask > 0) & fluid[:, None]
-    e = pr.rij / jnp.sqrt(jnp.where(close, pr.r2, 1.0))[..., None]
-    vn = jnp.sum(u[:, None, :] * e, axis=-1)
-    push = jnp.where(close & (vn < 0), -vn, 0.0)
-    return u + jnp.sum(push[..., None] * e, axis=1)
+    nearest = jnp.argmin(jnp.where(close, pr.r2, jnp.inf), axis=1)
+    j = jnp.take_along_axis(pr.idx, nearest[:, None], axis=1)[:, 0]
+    n = jnp.take(normal, j, axis=0, mode="clip")
+    un = jnp.sum(u * n, axis=-1)
+    into = jnp.any(close, axis=1) & (un > 0)
+    return u - jnp.where(into, un, 0.0)[:, None] * n
 
 def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, dt, m, eta):
     """The PPE (17)-(19) at the predicted positions: ``(system, b, x0, scale)``.
@@ -444,6 +454,7 @@ def initial_state(geometry, params: Params, config: SceneConfig, velocity=None,
         position=pos, velocity=vel, pressure=jnp.zeros((n,), dtype),
         density=rho_ref, rho_ref=rho_ref, kind=kind,
         active=jnp.ones((n,), bool), mirror=jnp.asarray(geometry.mirror, jnp.int32),
+        normal=jnp.asarray(geometry.normal, dtype),
         time=jnp.asarray(0.0, dtype), dt=jnp.asarray(dt0, dtype),
         step=jnp.asarray(0, jnp.int32),
     )

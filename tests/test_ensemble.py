@@ -136,7 +136,7 @@ def test_sharded_ensemble_over_two_devices_matches_single_runs(references, tmp_p
     got = np.load(out)
     for i, (ref, _) in enumerate(references):
         member = jisph.ParticleState(**{f: getattr(ref, f) for f in (
-            "rho_ref", "density", "kind", "active", "mirror", "dt")},
+            "rho_ref", "density", "kind", "active", "mirror", "normal", "dt")},
             position=got["position"][i], velocity=got["velocity"][i],
             pressure=got["pressure"][i], step=got["step"][i], time=got["time"][i])
         close(member, ref)

@@ -58,7 +58,8 @@ def test_padded_layout_keeps_every_experiment_and_isolates_the_padding():
     hi = lo + np.asarray(batch.spec.box)
     for i, s in enumerate(sc):
         own = batch.member(i)
-        for f in ("position", "velocity", "pressure", "density", "rho_ref", "kind", "active"):
+        for f in ("position", "velocity", "pressure", "density", "rho_ref", "kind", "active",
+                  "normal"):
             np.testing.assert_array_equal(np.asarray(getattr(own, f)),
                                           np.asarray(getattr(s.state, f)), err_msg=f)
         # mirrors: every dummy of the layout copies the wall particle it copied before

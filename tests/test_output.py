@@ -48,6 +48,7 @@ def fake_state(n=7, seed=0):
         "pressure": rng.random(n) * 1e4, "density": 1000 + rng.random(n),
         "rho_ref": np.full(n, 1000.0), "kind": rng.integers(0, 3, n).astype(np.int32),
         "active": rng.random(n) > 0.2, "mirror": np.arange(n, dtype=np.int32),
+        "normal": rng.standard_normal((n, 2)),
         "time": np.array(0.125), "dt": np.array(1e-4), "step": np.array(42, np.int32),
     }
 
