@@ -134,7 +134,10 @@ def test_unknown_case_lists_the_known_ones():
 def test_open_end_conserves_the_water_it_lets_out():
     """Water slides down a slope and out of the open end; every fluid particle is either in
     the channel or counted as outflow (or as lost), nothing re-enters, nothing goes non-finite.
-    Measured: 150 of 168 particles leave by 0.9 s; a one-particle film (18) stays on the slope."""
+    Measured (wall guard along the wall normal): 154 of 168 particles leave by 1.5 s; a
+    one-particle film of 14 still slides down the slope at 0.06-0.16 m/s (with μ = 0: a
+    numerical wall friction), 166 have left by 8 s. Not all the water leaves in the time a
+    default test can afford."""
     r = jisph.simulate(DRAIN)
     n0 = r.scene.geometry.n_fluid
     kind = np.asarray(r.state.kind)
