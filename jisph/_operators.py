@@ -89,6 +89,17 @@ def divergence(p: Pairs, m, velocity, rho, form: str = "difference"):
     raise ValueError(f"divergence form must be 'difference' or 'paper', got {form!r}")
 
 
+def normal_divergence(p: Pairs, m, velocity, rho, normal):
+    """The difference divergence with only the velocity differences along n_i:
+    (1/ρ_i) Σ_j m ((u_j − u_i)·n_i)(n_i·∇_i W_ij). For wall rows (n_i the wall normal) it
+    keeps what compresses or opens the fluid against the wall and drops tangential sliding
+    past the discrete wall particles."""
+    du = gather(velocity, p.idx) - velocity[:, None, :]
+    n = normal[:, None, :]
+    dn = jnp.sum(du * n, axis=-1) * jnp.sum(n * p.rij, axis=-1)
+    return m / rho * jnp.sum(dn * p.f, axis=1)
+
+
 def laplacian_weights(p: Pairs, m, rho, eta):
     """a_ij ≥ 0 with ∇·((1/ρ)∇P)_i = −Σ_j a_ij (P_i − P_j) (eq. 8).
 

@@ -35,6 +35,7 @@ SOURCES = ("mixed", "density_invariant", "divergence_free")
 DIVERGENCE_FORMS = ("difference", "paper")
 SURFACE_RULES = ("hard", "smooth")
 LAPLACIANS = ("projection", "brookshaw")
+WALL_SOURCES = ("full", "normal")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +112,19 @@ class SceneConfig:
         and loses its velocity into the wall; counted per step (StepInfo.guarded) and warned
         about (not in the paper; a safeguard, like wall_guard, against particles that slip
         between the wall particles of a slope: measured on the sill's lee slope).
+      wall_source: the divergence source of the wall rows of the PPE. "full" (default, the
+        paper's) is ∇·u* at the wall particle from every velocity difference; "normal" keeps
+        only the differences along the wall normal (`_operators.normal_divergence`). Fluid
+        sliding along the discrete wall particles compresses the support of the wall particle
+        ahead and opens that of the one behind, so with "full" the wall pressures brake
+        tangential motion: a numerical wall friction, present with μ = 0. Measured: on the
+        22° slope of tests/data/drain.toml (μ = 0) a one-particle film slides at
+        0.06-0.16 m/s and 154 of 168 particles have left by 1.5 s (166 by 8 s) with "full";
+        all 168 by 1.0 s with "normal". Martin & Moyce (a/dr = 10): the front runs further
+        ahead of the data with "normal" (7.5 % against 4.2 %); the hump at dr = 0.05 over
+        9.5 s: Ritter 18.1 % (full 17.6 %), outflow 0.45 against 0.30 m², 5 lost particles
+        against 16. Not the default: it changes the flood waves a lot and no measured data
+        here decides between the two.
     """
 
     dr: float
@@ -135,6 +149,7 @@ class SceneConfig:
     dt_max: Optional[float] = None
     projection_stabilisation: float = 0.0
     bed_guard: Optional[tuple] = None
+    wall_source: str = "full"
 
     def __post_init__(self):
         def need(name, value, allowed):
@@ -145,6 +160,7 @@ class SceneConfig:
         need("divergence_form", self.divergence_form, DIVERGENCE_FORMS)
         need("laplacian", self.laplacian, LAPLACIANS)
         need("wall_unknowns", self.wall_unknowns, ("density", "wetted"))
+        need("wall_source", self.wall_source, WALL_SOURCES)
         if self.lost_particles is not None:
             need("lost_particles", self.lost_particles, ("remove", "stop"))
             if self.lost_particles == "remove" and self.park is None:
@@ -405,6 +421,9 @@ def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, 
     rhs = jnp.zeros_like(rho_star)
     if config.source in ("mixed", "divergence_free"):
         div = ops.divergence(pr, m, u_star, rho_op, config.divergence_form)
+        if config.wall_source == "normal":
+            div = jnp.where(solid, ops.normal_divergence(pr, m, u_star, rho_op, state.normal),
+                            div)
         rhs = rhs + div / dt
     if config.source in ("mixed", "density_invariant"):
         alpha = 1.0 if config.source == "density_invariant" else params.source_relaxation

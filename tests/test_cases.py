@@ -166,3 +166,18 @@ def test_fluid_blocks_hold_exactly_their_volume():
 
     with pytest.warns(GeometryWarning, match=r"level = 0.5 m is 16.67 dr.*represent 0.51 m"):
         load_case("still_tank", dr=0.03).build()
+
+
+def test_all_the_water_leaves_without_the_tangential_wall_source():
+    """The same drain with the wall rows' PPE source along the wall normal only
+    (`SceneConfig.wall_source = "normal"`, which removes the numerical wall friction of the
+    default "full" source): every particle leaves through the open end, none is lost, the
+    outflowed volume equals the initial volume. Measured: all 168 by 1.0 s."""
+    r = jisph.simulate(load_case(DRAIN, **{"solver.wall_source": "normal"}))
+    n0 = r.scene.geometry.n_fluid
+    kind = np.asarray(r.state.kind)
+    assert int(np.asarray(r.state.active)[kind == Kind.FLUID].sum()) == 0
+    assert r.lost[-1] == 0
+    assert r.outflow[-1] == pytest.approx(n0 * r.case.dr**2, rel=1e-12)
+    assert np.all(np.diff(r.outflow) >= 0)
+    assert np.all(np.isfinite(np.asarray(r.state.position)))

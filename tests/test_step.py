@@ -155,3 +155,35 @@ def test_bed_guard_puts_back_and_counts():
     assert xn[2, 0] <= 2.0 and un[2, 0] == 0.0
     np.testing.assert_array_equal(xn[3:], np.asarray(x[3:]))  # above the bed; a wall particle
     np.testing.assert_array_equal(un[3:], np.asarray(u[3:]))
+
+
+def test_normal_wall_source_drops_only_tangential_sliding():
+    """`_operators.normal_divergence` on the bed rows of a tank with jittered fluid: a
+    velocity along the bed gives the bed rows no source (the "full" divergence gives one), a
+    velocity along the bed normal gives them exactly the full divergence."""
+    from jisph import _operators as ops
+
+    scene = jisph.still_tank(dr=0.05)
+    st = scene.state
+    rng = np.random.default_rng(1)
+    fluid = np.asarray(st.kind) == int(jisph.Kind.FLUID)
+    x = np.asarray(st.position).copy()
+    x[fluid] += rng.uniform(-0.2, 0.2, (fluid.sum(), 2)) * 0.05
+    n = len(x)
+    idx = jnp.broadcast_to(jnp.arange(n), (n, n))
+    h = float(scene.params.h_over_dr) * 0.05
+    pr = ops.pairs(idx, jnp.asarray(x), h)
+    m, rho = 1000.0 * 0.05**2, jnp.full((n,), 1000.0)
+    normal = np.asarray(st.normal)
+    bed = (np.asarray(st.kind) == int(jisph.Kind.WALL)) & np.isclose(normal[:, 1], -1.0)
+    bed &= (x[:, 0] > 0.1) & (x[:, 0] < 0.9)  # away from the corners (mitred normals)
+    assert bed.sum() >= 10
+    for u, zero in (((1.0, 0.0), True), ((0.0, 1.0), False)):
+        vel = jnp.asarray(np.where(fluid[:, None], u, 0.0))
+        full = np.asarray(ops.divergence(pr, m, vel, rho))[bed]
+        nrm = np.asarray(ops.normal_divergence(pr, m, vel, rho, jnp.asarray(normal)))[bed]
+        assert np.max(np.abs(full)) > 1e-2
+        if zero:
+            assert np.max(np.abs(nrm)) < 1e-12 * np.max(np.abs(full))
+        else:
+            np.testing.assert_allclose(nrm, full, rtol=1e-12, atol=1e-12)
