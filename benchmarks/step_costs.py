@@ -3,8 +3,14 @@
 For dam breaks of about 5k, 20k and 80k particles in float32 and float64: time of each stage
 (neighbour maintenance, density + viscosity, pruning + ρ*, PPE assembly, one CG mat-vec, the
 whole CG, correction), CG iterations, particle-steps per second of a scanned chunk, the mat-vec
-against a scipy CSR mat-vec of the same unreduced Laplacian measured in the same run, and the
-compile time of a 16-step chunk.
+against a scipy CSR mat-vec of the same unreduced Laplacian measured in the same run, the
+compile time of a 16-step chunk (``lower`` + ``compile`` of the jitted chunk alone; the first
+chunk's wall time, which adds the neighbour allocation and running its 16 steps, is reported
+apart), and the share of neighbour maintenance in a step: the rebuild time times the rebuild
+frequency, plus the displacement check of every step. Rebuilds are counted from the timed
+window's history: jax-md rebuilds when a particle has moved more than half the skin since the
+last rebuild, and the largest displacement is bounded by the running sum of v_max·dt, so
+the counted rebuilds (each time that sum passes skin/2) are an upper bound.
 
     python -m benchmarks.step_costs [--sizes 5000 20000 80000] [--dtypes float64 float32]
 
@@ -54,9 +60,13 @@ def scene_for(n_particles, dtype):
 def measure(n_target, dtype):
     scene, dr = scene_for(n_target, dtype)
     sim = scene.simulation(chunk_steps=16)
+    tgt = jnp.asarray(float(sim.state.dt) * 16 * 0.999, sim.state.dt.dtype)
     t0 = time.perf_counter()
-    sim.advance(float(sim.state.dt) * 16 * 0.999)  # first chunk: compile + run
+    sim._chunk().lower(sim.state, sim.nbrs, sim.params, tgt).compile()
     compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sim.advance(float(tgt))  # first chunk: allocation, compile (again) and 16 steps
+    first_chunk_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     n_before = sim.steps
     sim.advance(float(sim.state.time) + 48 * float(sim.state.dt) * 0.999)  # ~3 chunks
@@ -127,13 +137,23 @@ def measure(n_target, dtype):
 
     hist = sim.history
     cg_its = float(np.mean(hist["cg_iterations"][-steps:])) if steps else float("nan")
+    # rebuilds in the timed window (upper bound, see the module docstring)
+    disp = np.asarray(hist["v_max"][-steps:]) * np.asarray(hist["dt"][-steps:])
+    rebuilds, acc = 0, 0.0
+    for d in disp:
+        acc += d
+        if acc > 0.5 * spec.skin:
+            rebuilds, acc = rebuilds + 1, 0.0
+    neighbour_share = (check + rebuild * rebuilds / max(steps, 1)) / (run_s / max(steps, 1))
     stages = dict(neighbour_check=check, neighbour_rebuild=rebuild, density_viscosity=dens,
                   prune_density_star=prune, ppe_assembly=asm, cg_matvec=mv, cg_solve=cg,
                   correction=corr)
     step_s = run_s / max(steps, 1)
     return dict(n_particles=n, n_fluid=scene.geometry.n_fluid, dr=dr, dtype=dtype,
                 neighbour_slots=int(sim.nbrs.idx.shape[1]), pair_slots=int(sim.pair_capacity),
-                compile_chunk16_s=compile_s, steps_timed=steps, step_s=step_s,
+                compile_chunk16_s=compile_s, first_chunk16_s=first_chunk_s,
+                steps_timed=steps, step_s=step_s, rebuilds_timed_upper=rebuilds,
+                neighbour_share_upper=neighbour_share,
                 particle_steps_per_s=n * steps / run_s, cg_iterations_mean=cg_its,
                 stages_s=stages,
                 csr_matvec_s=csr, laplacian_matvec_s=lap_only,

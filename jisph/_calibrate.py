@@ -360,12 +360,16 @@ class Rollout:
         self.pair_capacity = min(int(math.ceil(n_pair * capacity_factor)) + 2,
                                  self.nbrs.idx.shape[1])
         self.state = state
+        self._build_step(segment_length, inner_checkpoint)
+
+    def _build_step(self, segment_length, inner_checkpoint):
+        """The compiled-once step (with the rollout's solve) and the checkpoint segments."""
         if segment_length is None:
             segment_length = int(math.ceil(math.sqrt(self.n_steps)))
         self.segment_length = max(1, min(int(segment_length), self.n_steps))
         self.inner_checkpoint = bool(inner_checkpoint)
-        self._step = make_step(config, self.spec, self.pair_capacity,
-                               solve=make_solve(config.cg_rtol, config.cg_maxiter))
+        self._step = make_step(self.config, self.spec, self.pair_capacity,
+                               solve=make_solve(self.config.cg_rtol, self.config.cg_maxiter))
         self._jitted = None
 
     # -- the pure function -----------------------------------------------------------------

@@ -35,12 +35,11 @@ import numpy as np
 
 from . import _kernels as K
 from . import _neighbors as nb
-from ._calibrate import RolloutInfo, Rollout, gauge_for, make_solve, schedule
+from ._calibrate import RolloutInfo, Rollout, gauge_for, schedule
 from ._ensemble import MEMBERS, member_lists, stack_lists, stack_params, _tree_stack
 from ._scenes import list_cutoff
 from ._simulate import count_pairs
 from ._state import Kind, ParticleState, Params
-from ._step import make_step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,13 +290,7 @@ class BatchRollout(Rollout):
             n_pair = max(n_pair, count_pairs(np.asarray(lists[i].idx), pos[i], K.SUPPORT * h))
         self.pair_capacity = min(int(math.ceil(n_pair * capacity_factor)) + 2,
                                  int(nbrs.idx.shape[-1]))
-        if segment_length is None:
-            segment_length = int(math.ceil(math.sqrt(self.n_steps)))
-        self.segment_length = max(1, min(int(segment_length), self.n_steps))
-        self.inner_checkpoint = bool(inner_checkpoint)
-        self._step = make_step(config, self.spec, self.pair_capacity,
-                               solve=make_solve(config.cg_rtol, config.cg_maxiter))
-        self._jitted = None
+        self._build_step(segment_length, inner_checkpoint)
 
         batched = jax.vmap(self.trajectory, in_axes=(0, 0, 0), axis_name=MEMBERS)
         if self.devices is None:

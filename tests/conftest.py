@@ -1,6 +1,11 @@
 """Shared fixtures. jisph enables float64 at import; tolerances below are per dtype."""
 
+import json
 import math
+import os
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -28,3 +33,16 @@ def fluid_mask(state):
 
 def sqrt_gh(depth):
     return math.sqrt(9.81 * depth)
+
+
+def run_on_two_host_devices(code: str, cfg: dict) -> dict:
+    """Run `code` in a subprocess with two CPU devices (``XLA_FLAGS=
+    --xla_force_host_platform_device_count=2``), passing `cfg` as JSON in argv[1]; returns the
+    JSON object of its last stdout line."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    root = pathlib.Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, "-c", code, json.dumps(cfg)], env=env, cwd=root,
+                         capture_output=True, text=True, timeout=600, check=False)
+    assert run.returncode == 0, run.stderr[-4000:]
+    return json.loads(run.stdout.strip().splitlines()[-1])

@@ -2,11 +2,6 @@
 runs, sharding over two (host) devices, a failing member reported without disturbing the others,
 and overflow recovery for the whole batch."""
 
-import json
-import os
-import pathlib
-import subprocess
-import sys
 import textwrap
 import warnings
 
@@ -15,6 +10,7 @@ import numpy as np
 import pytest
 
 import jisph
+from conftest import run_on_two_host_devices
 from jisph._ensemble import (Ensemble, grid_points, params_grid, process_slice,
                              simulate_batch, stack_params, unstack_params)
 
@@ -120,13 +116,7 @@ CHILD = textwrap.dedent("""
 def test_sharded_ensemble_over_two_devices_matches_single_runs(references, tmp_path):
     out = tmp_path / "members.npz"
     cfg = dict(scene=SCENE, betas=BETAS, chunk=CHUNK, t_end=T_END, out=str(out))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    root = pathlib.Path(__file__).resolve().parents[1]
-    run = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], env=env, cwd=root,
-                         capture_output=True, text=True, timeout=600, check=False)
-    assert run.returncode == 0, run.stderr[-4000:]
-    info = json.loads(run.stdout.strip().splitlines()[-1])
+    info = run_on_two_host_devices(CHILD, cfg)
     assert info["trace_count"] == 1
     assert len(info["shard_devices"]) == 2, info  # the batch lives on both devices
     assert sorted(set(info["member_devices"])) == info["shard_devices"]

@@ -7,11 +7,6 @@ The experiments are a small laboratory series: two column collapses in the same 
 302 in all).
 """
 
-import json
-import os
-import pathlib
-import subprocess
-import sys
 import textwrap
 
 import jax.numpy as jnp
@@ -22,6 +17,7 @@ import jisph
 from jisph import _calibrate as C
 from jisph._experiments import stack_scenes
 from jisph._scenes import list_cutoff
+from conftest import run_on_two_host_devices
 
 A = 0.05
 DR = A / 7
@@ -203,13 +199,7 @@ def test_joint_objective_sharded_over_two_devices(series):
     loss, grad, levels, _ = both.evaluate(series["start"])
     cfg = dict(a=A, dr=DR, ratios=RATIOS, dt_max=KW["dt_max"], start=series["start"],
                data=[[np.asarray(v).tolist() for v in d] for d in series["data"]])
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    root = pathlib.Path(__file__).resolve().parents[1]
-    run = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], env=env, cwd=root,
-                         capture_output=True, text=True, timeout=600, check=False)
-    assert run.returncode == 0, run.stderr[-4000:]
-    info = json.loads(run.stdout.strip().splitlines()[-1])
+    info = run_on_two_host_devices(CHILD, cfg)
     print({k: info[k] for k in ("loss", "grad", "devices", "member_devices", "spec")})
     assert len(info["devices"]) == 2  # one experiment on each device
     assert sorted(info["member_devices"]) == info["devices"]
