@@ -124,7 +124,9 @@ class SceneConfig:
         ahead of the data with "normal" (7.5 % against 4.2 %); the hump at dr = 0.05 over
         9.5 s: Ritter 18.1 % (full 17.6 %), outflow 0.45 against 0.30 m², 5 lost particles
         against 16. Not the default: it changes the flood waves a lot and no measured data
-        here decides between the two.
+        here decides between the two. "brookshaw" only (the projection operator implies its
+        own divergence). In a still tank (Brookshaw, dr = 0.02, 1 s) it makes no difference
+        (v_max 0.050 against 0.076 √(gH) at 1 s, 0.013 both in the middle).
     """
 
     dr: float
@@ -166,6 +168,10 @@ class SceneConfig:
             if self.lost_particles == "remove" and self.park is None:
                 raise ValueError("SceneConfig.lost_particles = 'remove' needs a parking "
                                  "lattice (SceneConfig.park)")
+        if self.laplacian == "projection" and self.wall_source != "full":
+            raise ValueError("SceneConfig.wall_source must be 'full' with laplacian="
+                             "'projection': D∘G implies its own divergence on every row "
+                             "(measured with 'normal': a still tank blows up at step 49)")
         if self.laplacian == "projection" and self.divergence_form != "difference":
             raise ValueError("SceneConfig.divergence_form must be 'difference' with "
                              "laplacian='projection' (its adjoint pair)")

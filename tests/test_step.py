@@ -106,6 +106,8 @@ def test_blow_up_stops_with_last_good_state():
     (dict(laplacian="x"), "SceneConfig.laplacian"),
     (dict(dr=-0.01), "SceneConfig.dr must be > 0"),
     (dict(cg_maxiter=0), "SceneConfig.cg_maxiter must be >= 1"),
+    (dict(wall_source="tangential"), "SceneConfig.wall_source = 'tangential'; allowed: full"),
+    (dict(wall_source="normal", laplacian="projection"), "wall_source must be 'full' with"),
 ])
 def test_bad_config_names_the_problem(kwargs, needle):
     base = dict(dr=0.01)
