@@ -186,11 +186,14 @@ def _calibrate(args):
 
     names = [n.strip().removeprefix("physics.") for n in args.fit.split(",") if n.strip()]
     try:
-        case = load_case(args.case, **_overrides(args))
-        scene = case.build()
+        cases = [load_case(c, **_overrides(args)) for c in args.case]
+        scenes = [c.build() for c in cases]
         from ._calibrate import Objective, case_data_points
 
-        data = case_data_points(case)
+        datas = [case_data_points(c) for c in cases]
+        case, scene = cases[0], scenes[0]
+        data = {k: np.concatenate([d[k] for d in datas]) for k in datas[0]}
+        experiment = np.concatenate([np.full(len(d["t"]), i) for i, d in enumerate(datas)])
         kw = {} if args.dt_max is None else dict(dt_max=args.dt_max)
         if args.optimizer not in ("gauss-newton", "adam"):
             raise ValueError(f"--optimizer {args.optimizer!r}; allowed: gauss-newton, adam")
@@ -198,8 +201,10 @@ def _calibrate(args):
             raise ValueError(f"--steps {args.steps}: allowed an integer >= 1")
         out = pathlib.Path(args.out)
         check_output_dir(out, force=args.force)
-        obj = Objective(scene, data, scene.params, names, checkpoint=args.checkpoint,
-                        rollout_kwargs=kw)
+        # several cases: one joint objective through the batched rollout (`_experiments`)
+        obj = Objective(scenes if len(scenes) > 1 else scene,
+                        datas if len(scenes) > 1 else data, scene.params, names,
+                        checkpoint=args.checkpoint, rollout_kwargs=kw)
     except (CaseError, ValueError, FileExistsError) as e:
         _fail(str(e))
     from ._calibrate import RolloutError
@@ -212,7 +217,10 @@ def _calibrate(args):
         _fail(f"the rollout failed: {e}", 3)
     out.mkdir(parents=True, exist_ok=True)
     start = {n: float(getattr(scene.params, n)) for n in names}
-    summary = dict(case=case.name, case_file=str(case.path), dr=case.dr, t_end=case.t_end,
+    label = "+".join(c.name for c in cases)
+    summary = dict(case=label, case_file=str(case.path), dr=case.dr, t_end=case.t_end,
+                   experiments=[dict(case=c.name, case_file=str(c.path), t_end=c.t_end,
+                                     points=int(len(d["t"]))) for c, d in zip(cases, datas)],
                    parameters=names, optimizer=args.optimizer, start=start,
                    calibrated=res.values, misfit_before_m=res.misfit_before,
                    misfit_after_m=res.misfit_after, evaluations=res.evaluations,
@@ -223,14 +231,16 @@ def _calibrate(args):
                    wall_s=round(res.wall_time, 2))
     atomic_write_text(out / "calibration.json", json.dumps(summary, indent=2))
     write_csv(out / "calibration.csv",
-              dict(t_s=data["t"], x_m=data["x"], measured_m=data["level"],
-                   before_m=res.levels_before, after_m=res.levels_after),
-              [f"jisph calibrate {case.name}: {', '.join(names)} by {args.optimizer}; "
+              dict(experiment=experiment, t_s=data["t"], x_m=data["x"],
+                   measured_m=data["level"], before_m=res.levels_before,
+                   after_m=res.levels_after),
+              [f"jisph calibrate {label}: {', '.join(names)} by {args.optimizer}; "
                f"smooth level (area per length) at the measured points",
+               "experiment: " + ", ".join(f"{i} = {c.name}" for i, c in enumerate(cases)),
                "sources: " + ", ".join(sorted(set(data["source"].tolist())))],
               {"t_s": "s", "x_m": "m", "measured_m": "m", "before_m": "m", "after_m": "m"})
     vals = ", ".join(f"{k} {start[k]:.6g} -> {v:.6g}" for k, v in res.values.items())
-    print(f"{case.name}: {vals}; RMS misfit {1e3 * res.misfit_before:.2f} -> "
+    print(f"{label}: {vals}; RMS misfit {1e3 * res.misfit_before:.2f} -> "
           f"{1e3 * res.misfit_after:.2f} mm over {len(data['t'])} points "
           f"({res.evaluations} rollouts of {res.n_steps} steps, {res.wall_time:.0f} s) -> {out}")
     return 0
@@ -288,8 +298,9 @@ def main(argv=None):
     sw.add_argument("--set", action="append", metavar="KEY=VALUE")
     sw.add_argument("--force", action="store_true")
     ca = sub.add_parser("calibrate", help="fit Params (beta, mu) by gradient to the case's "
-                        "measured levels")
-    ca.add_argument("case")
+                        "measured levels; several cases (same solver settings and dr) are "
+                        "calibrated jointly, one batched rollout")
+    ca.add_argument("case", nargs="+")
     ca.add_argument("--out", required=True)
     ca.add_argument("--fit", default="beta,mu", help="comma-separated Params fields")
     ca.add_argument("--optimizer", default="gauss-newton", help="gauss-newton or adam")

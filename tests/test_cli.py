@@ -178,19 +178,45 @@ def test_plot_redraws_from_the_run_directory(tmp_path, uninterrupted):
     assert len(anim) == 1 and anim[0].stat().st_size > 10000
 
 
-def test_calibrate_writes_its_fit(tmp_path):
+CALIBRATE = ("--dr", "0.019", "--t-end", "0.16", "--steps", "2", "--quiet")
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cal") / "cal"
+    r = jisph("calibrate", "spheric_test5", *CALIBRATE, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_calibrate_writes_its_fit(calibrated):
     """`jisph calibrate` on a coarse SPHERIC Test 5 to the first measured snapshot: the
     summary and the points are written, the misfit does not grow (Levenberg-Marquardt
     accepts only steps that lower the loss)."""
-    out = tmp_path / "cal"
-    r = jisph("calibrate", "spheric_test5", "--dr", "0.019", "--t-end", "0.16", "--steps", "2",
-              "--out", str(out), "--quiet")
-    assert r.returncode == 0, r.stderr
+    out = calibrated
     s = json.loads((out / "calibration.json").read_text())
     assert s["parameters"] == ["beta", "mu"] and s["points"] > 20
     assert s["misfit_after_m"] <= s["misfit_before_m"]
     assert 0.8 < s["calibrated"]["beta"] < 0.99 and s["calibrated"]["mu"] > 0
     assert (out / "calibration.csv").read_text().count("\n") > s["points"]
+
+
+def test_calibrate_several_cases_jointly(calibrated, tmp_path):
+    """Two cases calibrated at once go through the batched rollout; with the same case twice
+    the pooled loss is the single loss, so the fit must be the single-case fit."""
+    out = tmp_path / "joint"
+    r = jisph("calibrate", "spheric_test5", "spheric_test5", *CALIBRATE, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    joint = json.loads((out / "calibration.json").read_text())
+    single = json.loads((calibrated / "calibration.json").read_text())
+    assert joint["case"] == "spheric_test5+spheric_test5"
+    assert [e["points"] for e in joint["experiments"]] == [single["points"]] * 2
+    assert joint["points"] == 2 * single["points"]
+    for name in ("beta", "mu"):
+        assert joint["calibrated"][name] == pytest.approx(single["calibrated"][name], rel=1e-6)
+    assert joint["misfit_after_m"] == pytest.approx(single["misfit_after_m"], rel=1e-6)
+    text = (out / "calibration.csv").read_text()
+    assert "experiment: 0 = spheric_test5, 1 = spheric_test5" in text
 
 
 @pytest.mark.parametrize("args, message", [
