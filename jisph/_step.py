@@ -112,8 +112,10 @@ class SceneConfig:
         and loses its velocity into the wall; counted per step (StepInfo.guarded) and warned
         about (not in the paper; a safeguard, like wall_guard, against particles that slip
         between the wall particles of a slope: measured on the sill's lee slope).
-      wall_source: the divergence source of the wall rows of the PPE. "full" (default, the
-        paper's) is ∇·u* at the wall particle from every velocity difference; "normal" keeps
+      wall_source: the divergence source of the wall rows of the PPE (with the divergence-free
+        or mixed source; the density-invariant term is zero on solid rows either way). "full"
+        (default) is ∇·u* at the wall particle from every velocity difference, as on fluid
+        rows; "normal" keeps
         only the differences along the wall normal (`_operators.normal_divergence`). Fluid
         sliding along the discrete wall particles compresses the support of the wall particle
         ahead and opens that of the one behind, so with "full" the wall pressures brake
