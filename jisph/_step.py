@@ -399,25 +399,32 @@ def _bed_guard(guard, x, u, fluid, dr):
     return x, u, jnp.sum(hit).astype(jnp.int32)
 
 
-def _wall_guard(pr, u, kind, normal, fluid, d_min):
-    """Remove the velocity with which a fluid particle moves into the wall: for a fluid
-    particle nearer than d_min to a wall particle (pairs at the predicted positions), the
-    component of its velocity along the outward normal of the nearest such wall particle,
-    where it points into the solid. The tangential velocity is kept.
+def _wall_guard(pr, u, kind, normal, fluid, d_min, passes: int = 2):
+    """Remove the velocity with which a fluid particle moves into the wall.
 
-    (An earlier form removed the approach along each close pair's direction, summed over the
-    pairs: a film particle on a slope, held between two wall particles, lost its velocity
-    towards both and stopped dead; measured: 18 of 168 particles frozen on the 22° slope of
-    tests/data/drain.toml, at exactly zero speed.)
+    For a fluid particle nearer than d_min to some wall particles (pairs at the predicted
+    positions), the velocity into the solid along those wall particles' outward normals is
+    removed: each pass takes the close wall particle whose normal the velocity enters most and
+    removes that component. Tangential velocity is kept; identical normals (a flat or sloped
+    wall) act once; at a corner the second pass takes the other wall.
+
+    Measured reasons for this form: (1) an earlier form removed the approach along each close
+    pair's direction, summed over the pairs; a film particle on a slope, held between two wall
+    particles, lost its velocity towards both and stopped dead (18 of 168 particles frozen on
+    the 22° slope of tests/data/drain.toml, at exactly zero speed). (2) The nearest wall
+    particle's normal alone let the PySPH dam break (7.6k fluid particles, 4 m tank) through
+    the corner of the end wall and the floor at its impact: BLOW_UP at t = 0.475 s.
     """
     wall_j = ops.gather(kind, pr.idx) == Kind.WALL
     close = wall_j & (pr.r2 < d_min * d_min) & (pr.mask > 0) & fluid[:, None]
-    nearest = jnp.argmin(jnp.where(close, pr.r2, jnp.inf), axis=1)
-    j = jnp.take_along_axis(pr.idx, nearest[:, None], axis=1)[:, 0]
-    n = jnp.take(normal, j, axis=0, mode="clip")
-    un = jnp.sum(u * n, axis=-1)
-    into = jnp.any(close, axis=1) & (un > 0)
-    return u - jnp.where(into, un, 0.0)[:, None] * n
+    n = ops.gather(normal, pr.idx)  # [N, K, 2]
+    for _ in range(passes):
+        un = jnp.where(close, jnp.sum(u[:, None, :] * n, axis=-1), 0.0)  # into the solid > 0
+        k = jnp.argmax(un, axis=1)
+        worst = jnp.take_along_axis(un, k[:, None], axis=1)[:, 0]
+        nk = jnp.take_along_axis(n, k[:, None, None], axis=1)[:, 0]
+        u = u - jnp.maximum(worst, 0.0)[:, None] * nk
+    return u
 
 def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, dt, m, eta):
     """The PPE (17)-(19) at the predicted positions: ``(system, b, x0, scale)``.
