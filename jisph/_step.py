@@ -83,10 +83,11 @@ class SceneConfig:
         only on free-surface particles, coefficient Params.shift_coefficient. Off by default:
         in the still tank it did not stop the growth of particle-scale swirls at the
         free-surface/wall corners (A = 0.01 and 0.1 measured).
-      wall_guard: after the correction, a fluid particle closer than dr/2 to a wall particle
-        loses the velocity component that approaches it (not in the paper; a safeguard for fast
-        impacts: without it a plunging jet at the lee toe of the hump went through the three
-        wall layers at t = 4.3 s, dr = 0.02).
+      wall_guard: after the correction, a fluid particle closer than dr/2 to wall particles
+        loses its velocity into the solid along their wall normals, keeping the tangential
+        part (`_wall_guard`; not in the paper; a safeguard for fast impacts: without it a
+        plunging jet at the lee toe of the hump went through the three wall layers at
+        t = 4.3 s, dr = 0.02).
       lost_particles: a fluid particle that leaves the search box (a wall leak or a splash over
         it) is "remove"d (parked, counted per step in StepInfo.lost, warned about) or makes the
         run "stop" (LEFT_DOMAIN). None (default): "remove" where the scene has a parking
