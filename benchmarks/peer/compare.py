@@ -138,6 +138,10 @@ def plan(quick, full=False):
     runs = []
     for key in ("coarse", "fine"):
         runs.append(("jisph", "jisph", "isph", None, key, {}))
+        if key == "coarse":
+            # measured: the default blows up at the end-wall impact (t = 0.475 s); with the
+            # clamp of negative pressures (the hump case's setting) it runs through it
+            runs.append(("jisph-clamp", "jisph", "isph + clamp", None, key, {"clamp": True}))
         thread_sets = (2, 1) if key == "coarse" or full else (2,)
         # sisph at dt = 1e-3: what the example actually runs (its own dt is lost, see
         # pysph_dam_break.py) and what the reference figures were measured at
@@ -167,6 +171,8 @@ def run_one(name, code, scheme, threads, key, extra, T_end, reuse, timeout, quie
     if code == "jisph":
         cmd = [sys.executable, str(HERE / "jisph_dam_break.py"), "--dx", repr(dx),
                "--tf", repr(tf), "--dT", repr(DT_GRID), "--out", str(out)]
+        if extra.get("clamp"):
+            cmd.append("--clamp")
         env = dict(os.environ)
     else:
         cmd = [str(PYSPH_PY), str(HERE / "pysph_dam_break.py"), "--scheme", scheme,
@@ -336,6 +342,8 @@ def ratios(rows):
         j = j[0]
         fastest = min(p, key=lambda r: r["wall_per_sim_s"])
         out[key] = dict(
+            jisph_run=j["name"], jisph_failed=[r["name"] for r in rows if r["code"] == "jisph"
+                                               and r["spacing"] == key and r.get("failed")],
             jisph_wall_per_sim_s=j["wall_per_sim_s"], jisph_error_mean=j["error_mean"],
             fastest_pysph=f"{fastest['name']} ({fastest['threads']} threads)",
             fastest_pysph_wall_per_sim_s=fastest["wall_per_sim_s"],

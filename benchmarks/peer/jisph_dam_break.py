@@ -28,7 +28,7 @@ import time
 HERE = pathlib.Path(__file__).resolve().parent
 
 
-def run(dx, tf, dT=0.1, chunk_steps=128, dtype="float64", progress=False):
+def run(dx, tf, dT=0.1, chunk_steps=128, dtype="float64", progress=False, clamp=False):
     import numpy as np
 
     import jax
@@ -40,7 +40,8 @@ def run(dx, tf, dT=0.1, chunk_steps=128, dtype="float64", progress=False):
 
     geo = pg.lattice(dx)
     a, H, L = geo["a_eff"], geo["H_eff"], geo["tank_length"]
-    scene = column_collapse(a=a, height_ratio=H / a, tank_length=L, dr=dx, dtype=dtype)
+    scene = column_collapse(a=a, height_ratio=H / a, tank_length=L, dr=dx, dtype=dtype,
+                            clamp_negative_pressure=clamp)
     sim = scene.simulation(chunk_steps=chunk_steps)
     ts = pg.t_scale(a)
     T_end = tf * ts
@@ -104,8 +105,11 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument("--out", required=True)
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--clamp", action="store_true",
+                    help="clamp negative pressures (SceneConfig.clamp_negative_pressure)")
     args = ap.parse_args(argv)
-    out, snaps = run(args.dx, args.tf, dT=args.dT, dtype=args.dtype, progress=args.progress)
+    out, snaps = run(args.dx, args.tf, dT=args.dT, dtype=args.dtype, progress=args.progress,
+                     clamp=args.clamp)
     import numpy as np
 
     snap_file = pathlib.Path(args.out).with_suffix(".npz")
