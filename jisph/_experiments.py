@@ -259,7 +259,6 @@ class BatchRollout(Rollout):
             raise ValueError("no steps to take: every observation time is the start time")
         gauges = gauges or [{}] * batch.n
         self.gauges = [gauge_for(sc, **dict(gauges[i])) for i, sc in enumerate(batch.scenes)]
-        self.gauge = self.gauges[0]
         self.fluid_index = np.arange(batch.fluid_slots)
 
         # devices and padding of the member axis
