@@ -1,8 +1,10 @@
 """Time loop: `lax.scan` chunks of steps, with host work (overflow recovery, output, progress)
 only between chunks.
 
-A chunk runs at most `chunk_steps` steps towards a target time and stops exactly on it (the
-last step is shortened), so outputs fall on the requested times. Steps after the target, or
+A chunk runs at most `chunk_steps` steps towards a target time and stops exactly on it, so
+outputs fall on the requested times: when less than two CFL steps remain they are split evenly
+(no step shorter than half the CFL step; a sliver of a step would report a pressure inflated by
+the divergence the previous step left, over the tiny Δt). Steps after the target, or
 after a step that raised a stop bit, are no-ops (`lax.cond`), and a step that raised a stop bit
 returns the state it started from: the chunk therefore hands back the last good state.
 

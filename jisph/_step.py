@@ -244,7 +244,11 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
 
     def step(carry, params: Params, t_target):
         state, nbrs, code = carry
-        dt = jnp.minimum(state.dt, t_target - state.time)
+        # towards an output time, split the last two steps' worth evenly: no step shorter than
+        # half the CFL step (the pressure of a projection carries the divergence left by the
+        # previous step over Δt, so a sliver of a step would report an inflated pressure)
+        rem = t_target - state.time
+        dt = jnp.where(rem <= state.dt, rem, jnp.where(rem < 2 * state.dt, 0.5 * rem, state.dt))
         h = params.h_over_dr * dr
         m = params.rho0 * dr * dr
         eta = params.eta_over_h * h

@@ -133,8 +133,22 @@ def test_time_step_rule(tank_run):
     scene, sim, _ = tank_run
     dt = np.asarray(sim.history["dt"])
     expected = float(scene.params.cfl) * scene.config.dr / float(scene.params.u_ref)
-    np.testing.assert_allclose(dt[1:-1], expected, rtol=1e-9)
+    np.testing.assert_allclose(dt[1:-2], expected, rtol=1e-9)
+    # 0.1 s is 110.7 steps: the last 1.7 steps' worth is split evenly, not 110 + a sliver
+    np.testing.assert_allclose(dt[-2:], 0.5 * (0.1 - dt[:-2].sum()), rtol=1e-9)
     assert math.isclose(sum(sim.history["dt"]), 0.1, rel_tol=1e-12)
+
+
+def test_no_sliver_step_before_an_output(tank):
+    """Outputs 1e-3 Δt past a whole number of steps: no step shorter than Δt/2, each output hit."""
+    sim = tank.simulation(chunk_steps=16)
+    expected = float(tank.params.cfl) * tank.config.dr / float(tank.params.u_ref)
+    targets = [k * 7 * expected + 1e-3 * expected for k in (1, 2, 3)]
+    for t in targets:
+        assert math.isclose(float(sim.advance(t).time), t, rel_tol=1e-12)
+    dt = np.asarray(sim.history["dt"])
+    assert dt.min() >= 0.5 * expected * (1 - 1e-9), dt.min() / expected  # old rule: 1e-3 Δt
+    assert len(dt) <= sum(math.ceil(7 + 1e-3) + 1 for _ in targets)
 
 
 def test_bed_guard_puts_back_and_counts():
