@@ -90,6 +90,12 @@ class Params:
 
     Attributes:
       beta: free-surface threshold β of eq. (11): ρ*_i < β (ρ0)_i marks a free-surface particle.
+        Default 0.96 (the paper's value is 0.94): measured on PySPH's dam break (7.6k fluid
+        particles), the surface row of the falling column sinks onto the row below (which
+        reaches ρ* = 1.07-1.09 ρ0) until its own ρ* is 0.937 ρ0, at the threshold; it then
+        flickers between Dirichlet and unknown, a reservoir-wide pressure mode of ±0.5 MPa
+        (50× hydrostatic) changes sign between steps and the run blows up at t = 0.42 s.
+        With 0.96 (and 0.97) it runs to the end without clamping negative pressures.
       mu: dynamic viscosity μ (Pa·s) of eqs. (2), (9).
       rho0: reference density of the fluid (kg/m³).
       g: gravitational acceleration (m/s², acting along −y).
@@ -119,7 +125,7 @@ class Params:
     def create(
         cls,
         *,
-        beta=0.94,
+        beta=0.96,
         mu=1.0e-3,
         rho0=1000.0,
         g=9.81,

@@ -139,8 +139,10 @@ def plan(quick, full=False):
     for key in ("coarse", "fine"):
         runs.append(("jisph", "jisph", "isph", None, key, {}))
         if key == "coarse":
-            # measured: the default blows up at the end-wall impact (t = 0.475 s); with the
-            # clamp of negative pressures (the hump case's setting) it runs through it
+            # measured: the default blows up in the reservoir before the front reaches the
+            # end wall (a reservoir-wide pressure mode that flips sign between steps, from
+            # t = 0.39 s); with the clamp of negative pressures (the hump case's setting) it
+            # runs to the end
             runs.append(("jisph-clamp", "jisph", "isph + clamp", None, key, {"clamp": True}))
         thread_sets = (2, 1) if key == "coarse" or full else (2,)
         # sisph at dt = 1e-3: what the example actually runs (its own dt is lost, see
