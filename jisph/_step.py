@@ -413,12 +413,12 @@ def _wall_guard(pr, u, kind, normal, fluid, d_min, passes: int = 2):
     removes that component. Tangential velocity is kept; identical normals (a flat or sloped
     wall) act once; at a corner the second pass takes the other wall.
 
-    Measured reasons for this form: (1) an earlier form removed the approach along each close
+    Measured reason for this form: an earlier form removed the approach along each close
     pair's direction, summed over the pairs; a film particle on a slope, held between two wall
     particles, lost its velocity towards both and stopped dead (18 of 168 particles frozen on
-    the 22° slope of tests/data/drain.toml, at exactly zero speed). (2) The nearest wall
-    particle's normal alone let the PySPH dam break (7.6k fluid particles, 4 m tank) through
-    the corner of the end wall and the floor at its impact: BLOW_UP at t = 0.475 s.
+    the 22° slope of tests/data/drain.toml, at exactly zero speed). The second pass is for
+    corners, where one normal does not hold both walls. (A PySPH dam-break blow-up once
+    blamed on a single-normal form was the free-surface flicker at β = 0.94; see Params.beta.)
     """
     wall_j = ops.gather(kind, pr.idx) == Kind.WALL
     close = wall_j & (pr.r2 < d_min * d_min) & (pr.mask > 0) & fluid[:, None]

@@ -148,7 +148,7 @@ def test_no_sliver_step_before_an_output(tank):
         assert math.isclose(float(sim.advance(t).time), t, rel_tol=1e-12)
     dt = np.asarray(sim.history["dt"])
     assert dt.min() >= 0.5 * expected * (1 - 1e-9), dt.min() / expected  # old rule: 1e-3 Δt
-    assert len(dt) <= sum(math.ceil(7 + 1e-3) + 1 for _ in targets)
+    assert len(dt) <= 3 * 9  # each interval of 7.001 Δt or 7 Δt: at most 8 whole steps + 1
 
 
 def test_bed_guard_puts_back_and_counts():
