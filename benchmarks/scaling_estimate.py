@@ -32,6 +32,8 @@ import numpy as np
 import jisph  # noqa: F401  (enables float64)
 from jisph._pressure import PPESystem, _pcg
 
+from benchmarks._common import timings
+
 OUT = pathlib.Path(__file__).resolve().parent / "results"
 K2 = 28
 HALO = 3  # columns within 2h = 2.4 dr of a cut
@@ -60,13 +62,8 @@ def lattice_system(nx, ny, dtype, x_offset=0):
 
 
 def best(fn, *args, reps=7):
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(min(ts)), float(np.median(ts))
+    """(best, median) seconds per call."""
+    return timings(fn, *args, reps=reps)
 
 
 ITERS = 40

@@ -37,17 +37,14 @@ from jisph import _operators as ops
 from jisph import _kernels as K
 from jisph._pressure import PPESystem, make_cg_solve
 
+from benchmarks._common import timings
+
 OUT = pathlib.Path(__file__).resolve().parent / "results"
 
 
 def timeit(fn, *args, reps=5):
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    """Median seconds per call."""
+    return timings(fn, *args, reps=reps)[1]
 
 
 def scene_for(n_particles, dtype):

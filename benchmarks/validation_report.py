@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from benchmarks._common import cpu_model
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 
@@ -37,26 +39,20 @@ STUDY = ("ozmen_cagatay_2014", (0.05, 0.025, 0.0125), 2.0)  # h0/5, h0/10, h0/20
 
 
 def _machine() -> str:
-    model = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{platform.node()}: {os.cpu_count()} cores, {model}"
+    return f"{platform.node()}: {os.cpu_count()} cores, {cpu_model()}"
 
 
 def _revision() -> str:
-    """The commit the run came from (with "+dirty" when the tree had changes)."""
+    """The commit the run came from (with "+dirty" when the code had changes)."""
     import subprocess
 
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, check=True,
                              capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=ROOT, check=True, capture_output=True, text=True).stdout
+        # the report's own outputs under docs/ do not count as a change of the code
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                ".", ":!docs"], cwd=ROOT, check=True, capture_output=True,
+                               text=True).stdout
         return rev + ("+dirty" if dirty.strip() else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

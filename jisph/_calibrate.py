@@ -764,26 +764,10 @@ class Objective:
         opt = optax.adam(learning_rate) if optimizer is None else optimizer
         theta = self.theta(dict(start or {}))
         opt_state = opt.init(theta)
-        hist_loss, levels = [], []
-        hist_val = {n: [] for n in parameters}
-        hist_grad = {n: [] for n in parameters}
-        t0 = _time.perf_counter()
+        hist = _History(self, progress)
         for it in range(steps + 1):
             loss, g_theta, lv, _ = self.evaluate_theta(theta, f"calibration iterate {it}")
-            vals = self.values(theta)
-            grads = self._natural(theta, g_theta)
-            hist_loss.append(loss)
-            levels.append(lv)
-            for n in parameters:
-                hist_val[n].append(vals[n])
-                hist_grad[n].append(grads[n])
-            if callable(progress):
-                progress(it, loss, vals, grads)
-            elif progress:
-                shown = ", ".join(f"{n} = {vals[n]:.6g}" for n in parameters)
-                print(f"[calibrate] iterate {it:3d}: loss = {loss:.6e} m², RMS misfit = "
-                      f"{math.sqrt(loss) * 1e3:.3f} mm; {shown} "
-                      f"({_time.perf_counter() - t0:.0f} s)", flush=True)
+            grads = hist.record(theta, loss, g_theta, lv, it, "iterate")
             if it == steps:
                 break
             if not all(math.isfinite(g_theta[n]) for n in parameters):
@@ -791,18 +775,7 @@ class Objective:
             g = {n: jnp.asarray(g_theta[n], self.rollout.dtype) for n in parameters}
             updates, opt_state = opt.update(g, opt_state, theta)
             theta = optax.apply_updates(theta, updates)
-        best = int(np.argmin(hist_loss))
-        values = {n: hist_val[n][best] for n in parameters}
-        return CalibrationResult(
-            values=values, params=self.params(values), loss_history=np.asarray(hist_loss),
-            value_history={n: np.asarray(v) for n, v in hist_val.items()},
-            grad_history={n: np.asarray(v) for n, v in hist_grad.items()},
-            gradients={n: hist_grad[n][best] for n in parameters},
-            misfit_before=math.sqrt(hist_loss[0]), misfit_after=math.sqrt(hist_loss[best]),
-            loss_before=hist_loss[0], loss_after=hist_loss[best], best_iteration=best,
-            n_steps=self.rollout.n_steps, wall_time=_time.perf_counter() - t0,
-            levels_before=levels[0], levels_after=levels[best],
-            evaluations=len(hist_loss))
+        return hist.result(len(hist.loss))
 
     def _gauss_newton(self, steps, progress, start, lam=1e-2, max_step=1.5, xtol=1e-7):
         """Levenberg-Marquardt on the residuals with forward-mode Jacobians.
@@ -814,26 +787,11 @@ class Objective:
         """
         parameters = self.parameters
         theta = self.theta(dict(start or {}))
-        hist_loss, levels = [], []
-        hist_val = {n: [] for n in parameters}
-        hist_grad = {n: [] for n in parameters}
-        t0 = _time.perf_counter()
+        hist = _History(self, progress)
 
         def record(theta, loss, r, jac, lv, it, tag):
             g_theta = {n: 2.0 * float(np.dot(jac[n], r)) for n in parameters}
-            vals, grads = self.values(theta), self._natural(theta, g_theta)
-            hist_loss.append(loss)
-            levels.append(lv)
-            for n in parameters:
-                hist_val[n].append(vals[n])
-                hist_grad[n].append(grads[n])
-            if callable(progress):
-                progress(it, loss, vals, grads)
-            elif progress:
-                shown = ", ".join(f"{n} = {vals[n]:.6g}" for n in parameters)
-                print(f"[calibrate] evaluation {it:3d} ({tag}): loss = {loss:.6e} m², RMS "
-                      f"misfit = {math.sqrt(loss) * 1e3:.3f} mm; {shown} "
-                      f"({_time.perf_counter() - t0:.0f} s)", flush=True)
+            hist.record(theta, loss, g_theta, lv, it, "evaluation", tag)
 
         loss, r, jac, lv, _ = self.residual_jacobian(theta, "calibration start")
         record(theta, loss, r, jac, lv, 0, "start")
@@ -865,17 +823,54 @@ class Objective:
                           f"{loss_t:.6e} m²; lambda -> {lam:.1e}", flush=True)
                 if lam > 1e8:
                     break
-        best = int(np.argmin(hist_loss))
-        values = {n: hist_val[n][best] for n in parameters}
+        return hist.result(evaluations)
+
+
+class _History:
+    """What an optimisation loop records per accepted iterate, its progress lines, and the
+    `CalibrationResult` built from them (the best iterate, not the last)."""
+
+    def __init__(self, objective, progress):
+        self.objective, self.progress = objective, progress
+        names = objective.parameters
+        self.loss, self.levels = [], []
+        self.values = {n: [] for n in names}
+        self.grads = {n: [] for n in names}
+        self.t0 = _time.perf_counter()
+
+    def record(self, theta, loss, g_theta, levels, it, label, tag=None):
+        """Record an iterate; returns its gradient in the parameters' natural units."""
+        obj = self.objective
+        vals, grads = obj.values(theta), obj._natural(theta, g_theta)
+        self.loss.append(loss)
+        self.levels.append(levels)
+        for n in obj.parameters:
+            self.values[n].append(vals[n])
+            self.grads[n].append(grads[n])
+        if callable(self.progress):
+            self.progress(it, loss, vals, grads)
+        elif self.progress:
+            shown = ", ".join(f"{n} = {vals[n]:.6g}" for n in obj.parameters)
+            what = f"{label} {it:3d}" + (f" ({tag})" if tag else "")
+            print(f"[calibrate] {what}: loss = {loss:.6e} m², RMS misfit = "
+                  f"{math.sqrt(loss) * 1e3:.3f} mm; {shown} "
+                  f"({_time.perf_counter() - self.t0:.0f} s)", flush=True)
+        return grads
+
+    def result(self, evaluations: int) -> CalibrationResult:
+        obj, loss = self.objective, self.loss
+        best = int(np.argmin(loss))
+        values = {n: self.values[n][best] for n in obj.parameters}
         return CalibrationResult(
-            values=values, params=self.params(values), loss_history=np.asarray(hist_loss),
-            value_history={n: np.asarray(v) for n, v in hist_val.items()},
-            grad_history={n: np.asarray(v) for n, v in hist_grad.items()},
-            gradients={n: hist_grad[n][best] for n in parameters},
-            misfit_before=math.sqrt(hist_loss[0]), misfit_after=math.sqrt(hist_loss[best]),
-            loss_before=hist_loss[0], loss_after=hist_loss[best], best_iteration=best,
-            n_steps=self.rollout.n_steps, wall_time=_time.perf_counter() - t0,
-            levels_before=levels[0], levels_after=levels[best], evaluations=evaluations)
+            values=values, params=obj.params(values), loss_history=np.asarray(loss),
+            value_history={n: np.asarray(v) for n, v in self.values.items()},
+            grad_history={n: np.asarray(v) for n, v in self.grads.items()},
+            gradients={n: self.grads[n][best] for n in obj.parameters},
+            misfit_before=math.sqrt(loss[0]), misfit_after=math.sqrt(loss[best]),
+            loss_before=loss[0], loss_after=loss[best], best_iteration=best,
+            n_steps=obj.rollout.n_steps, wall_time=_time.perf_counter() - self.t0,
+            levels_before=self.levels[0], levels_after=self.levels[best],
+            evaluations=evaluations)
 
 
 def calibrate(scene_or_case, data, params0: Optional[Params] = None,

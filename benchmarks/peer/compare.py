@@ -45,7 +45,10 @@ RUNS = HERE / "runs"
 PYSPH_PY = HERE / ".venv-pysph" / "bin" / "python"
 
 sys.path.insert(0, str(HERE))
+sys.path.insert(1, str(ROOT))
 import peer_geometry as pg  # noqa: E402
+
+from benchmarks._common import cpu_model  # noqa: E402
 
 T_END = 2.4  # last measured point compared: T = 2.283 (Z = 2.689 < L/a - 1 = 2.92)
 T_END_QUICK = 0.9  # first measured points at T = 0.832 and 0.849
@@ -53,14 +56,7 @@ DT_GRID = 0.1  # front sampled every 0.1 in T, as in jisph._validate.martin_moyc
 
 
 def machine():
-    model = "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    model = cpu_model()
     nproc = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
     mem = "?"
     try:
