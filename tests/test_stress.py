@@ -62,3 +62,14 @@ def test_too_large_a_step_stops_loudly_with_the_last_good_state():
     assert "STEP_TOO_LARGE" in r["stopped"] and "step" in r["stopped"] and "t =" in r["stopped"]
     assert r["last_good_state_finite"] and r["crossed_wall"] == 0
     assert 0 < r["t"] < 0.1
+
+
+def test_one_command_runs_the_parts_asked_for(capsys):
+    """`python -m benchmarks` runs the named parts in order and nothing else."""
+    from benchmarks import __main__ as everything
+
+    everything.main(["--skip", *everything.PARTS])
+    assert capsys.readouterr().out == ""
+    with pytest.raises(SystemExit):
+        everything.main(["--only"])
+    assert "needs at least one of: pareto" in capsys.readouterr().err

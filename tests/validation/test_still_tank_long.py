@@ -38,7 +38,8 @@ def test_bed_pressure_and_containment(long_run):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 2 acceptance not met: particle-scale swirls "
                    "from the free-surface/wall corners grow to ~0.06 m/s by 3 s (target "
-                   "2.2 mm/s); see the issue-2 closing note")
+                   "2.2 mm/s): the square-lattice surface row is an unstable equilibrium of "
+                   "eq. (6) with P = 0 on it (README, Known limits)")
 def test_still_after_three_seconds(long_run):
     _, _, state = long_run
     speed = np.linalg.norm(np.asarray(state.velocity), axis=1)[np.asarray(state.kind) == 0]
