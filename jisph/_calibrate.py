@@ -318,31 +318,16 @@ class Rollout:
                  capacity_factor: float = 1.5, segment_length: Optional[int] = None,
                  level_width: float = 2.0, bed=None, x_range=None, cg_rtol=None,
                  params: Optional[Params] = None, inner_checkpoint: bool = True):
-        if checkpoint not in CHECKPOINTS:
-            raise ValueError(f"checkpoint = {checkpoint!r}; allowed: {', '.join(CHECKPOINTS)}")
-        config = scene.config
-        if cg_rtol is not None:
-            config = dataclasses.replace(config, cg_rtol=float(cg_rtol))
-        self.config, self.spec, self.checkpoint = config, scene.spec, checkpoint
+        self._configure(scene.config, scene.spec, checkpoint, cg_rtol)
+        config = self.config
         p = scene.params if params is None else params
         state = scene.state
-        self.dtype = config.jdtype
         t_obs = np.asarray(t_obs, float).ravel()
         x_obs = np.asarray(x_obs, float).ravel()
         if t_obs.shape != x_obs.shape:
             raise ValueError(f"t_obs and x_obs differ in shape: {t_obs.shape} vs {x_obs.shape}")
-        if dt_max is None:
-            dt_max = config.dt_max
-        if dt_max is None:
-            dt_max = float(p.cfl) * config.dr / (2.0 * float(p.u_ref))
-        self.dt_max = float(dt_max)
-        self.times = np.unique(t_obs)
-        self.slot = np.searchsorted(self.times, t_obs).astype(np.int32)
         self.t_obs, self.x_obs = t_obs, x_obs
-        self.dts, self.obs = schedule(float(state.time), self.times, self.dt_max)
-        self.n_steps = len(self.dts)
-        if self.n_steps == 0:
-            raise ValueError("no steps to take: every observation time is the start time")
+        self._set_schedule(float(state.time), dt_max, [p])
         self.gauge = gauge_for(scene, level_width, bed, x_range)
         kind = np.asarray(state.kind)
         self.fluid_index = np.flatnonzero(kind == int(Kind.FLUID))
@@ -361,6 +346,31 @@ class Rollout:
                                  self.nbrs.idx.shape[1])
         self.state = state
         self._build_step(segment_length, inner_checkpoint)
+
+    def _configure(self, config, spec, checkpoint, cg_rtol):
+        """The scene config (with the rollout's own `cg_rtol`, if given) and checkpointing."""
+        if checkpoint not in CHECKPOINTS:
+            raise ValueError(f"checkpoint = {checkpoint!r}; allowed: {', '.join(CHECKPOINTS)}")
+        if cg_rtol is not None:
+            config = dataclasses.replace(config, cg_rtol=float(cg_rtol))
+        self.config, self.spec, self.checkpoint = config, spec, checkpoint
+        self.dtype = config.jdtype
+
+    def _set_schedule(self, t0, dt_max, params_list):
+        """The fixed-step schedule from t0 through the unique times of `self.t_obs`: by
+        default Δt ≤ cfl·dr/(2 u_ref), the smallest over `params_list`."""
+        if dt_max is None:
+            dt_max = self.config.dt_max
+        if dt_max is None:
+            dt_max = min(float(p.cfl) * self.config.dr / (2.0 * float(p.u_ref))
+                         for p in params_list)
+        self.dt_max = float(dt_max)
+        self.times = np.unique(self.t_obs)
+        self.slot = np.searchsorted(self.times, self.t_obs).astype(np.int32)
+        self.dts, self.obs = schedule(t0, self.times, self.dt_max)
+        self.n_steps = len(self.dts)
+        if self.n_steps == 0:
+            raise ValueError("no steps to take: every observation time is the start time")
 
     def _build_step(self, segment_length, inner_checkpoint):
         """The compiled-once step (with the rollout's solve) and the checkpoint segments."""

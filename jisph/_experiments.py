@@ -35,7 +35,7 @@ import numpy as np
 
 from . import _kernels as K
 from . import _neighbors as nb
-from ._calibrate import RolloutInfo, Rollout, gauge_for, schedule
+from ._calibrate import RolloutInfo, Rollout, gauge_for
 from ._ensemble import MEMBERS, member_lists, stack_lists, stack_params, _tree_stack
 from ._scenes import list_cutoff
 from ._simulate import count_pairs
@@ -214,11 +214,8 @@ class BatchRollout(Rollout):
                  segment_length: Optional[int] = None, gauges: Optional[Sequence] = None,
                  cg_rtol=None, inner_checkpoint: bool = True,
                  devices: Optional[Sequence] = None):
-        from ._calibrate import CHECKPOINTS
-
         batch = experiments if isinstance(experiments, SceneBatch) else stack_scenes(experiments)
-        if checkpoint not in CHECKPOINTS:
-            raise ValueError(f"checkpoint = {checkpoint!r}; allowed: {', '.join(CHECKPOINTS)}")
+        self._configure(batch.config, batch.spec, checkpoint, cg_rtol)
         if len(observations) != batch.n:
             raise ValueError(f"{len(observations)} observation sets for {batch.n} experiments")
         fields = {f.name for f in dataclasses.fields(Params)}
@@ -226,12 +223,7 @@ class BatchRollout(Rollout):
         if unknown:
             raise ValueError(f"unknown shared parameter(s) {unknown}; Params fields: "
                              f"{', '.join(sorted(fields))}")
-        config = batch.config
-        if cg_rtol is not None:
-            config = dataclasses.replace(config, cg_rtol=float(cg_rtol))
         self.batch, self.shared = batch, tuple(shared)
-        self.config, self.spec, self.checkpoint = config, batch.spec, checkpoint
-        self.dtype = config.jdtype
         obs = []
         for i, (t, x) in enumerate(observations):
             t, x = np.asarray(t, float).ravel(), np.asarray(x, float).ravel()
@@ -243,20 +235,9 @@ class BatchRollout(Rollout):
         self.t_obs = np.concatenate([t for t, _ in obs])
         self.x_obs = np.concatenate([x for _, x in obs])
         self.member_of = np.concatenate([np.full(len(t), i) for i, (t, _) in enumerate(obs)])
-        if dt_max is None:
-            dt_max = config.dt_max
-        if dt_max is None:
-            dt_max = min(float(sc.params.cfl) * config.dr / (2.0 * float(sc.params.u_ref))
-                         for sc in batch.scenes)
-        self.dt_max = float(dt_max)
-        self.times = np.unique(self.t_obs)
-        self.slot = np.searchsorted(self.times, self.t_obs).astype(np.int32)
+        self._set_schedule(float(batch.state.time[0]), dt_max,
+                           [sc.params for sc in batch.scenes])
         self.member_slot = [np.searchsorted(self.times, t).astype(np.int32) for t, _ in obs]
-        t0 = float(batch.state.time[0])
-        self.dts, self.obs = schedule(t0, self.times, self.dt_max)
-        self.n_steps = len(self.dts)
-        if self.n_steps == 0:
-            raise ValueError("no steps to take: every observation time is the start time")
         gauges = gauges or [{}] * batch.n
         self.gauges = [gauge_for(sc, **dict(gauges[i])) for i, sc in enumerate(batch.scenes)]
         self.fluid_index = np.arange(batch.fluid_slots)
@@ -285,7 +266,7 @@ class BatchRollout(Rollout):
         nbrs = stack_lists(lists, pos.shape[1], self.spec.skin)
         n_pair = 0
         for i in range(batch.n):
-            h = float(batch.params.h_over_dr[i]) * config.dr
+            h = float(batch.params.h_over_dr[i]) * self.config.dr
             n_pair = max(n_pair, count_pairs(np.asarray(lists[i].idx), pos[i], K.SUPPORT * h))
         self.pair_capacity = min(int(math.ceil(n_pair * capacity_factor)) + 2,
                                  int(nbrs.idx.shape[-1]))
