@@ -2,10 +2,11 @@
 solid particles (walls and dummies, which never move), per case at its initial state.
 
 That share bounds what a "static wall pairs" specialisation could save in the stages that
-loop over pairs (density, viscosity, pruning, PPE assembly, mat-vec). It is only a bound: the
-PPE still needs the pairs between a wetted wall particle and its solid neighbours (their
-weights a_ij also depend on the wall particles' summation density, which the fluid changes),
-so only pairs between solids that no fluid reaches could be dropped for good.
+loop over pairs (density, viscosity, pruning, PPE assembly, mat-vec). It is only a bound. The
+PPE still needs the pairs between a wetted wall particle and its solid neighbours; their
+weights a_ij are static (solid rows use the reference density, not a summation density), so
+they could be computed once, but the pair table is dense ([N, K] for every row), and dropping
+solid-solid pairs saves work only if solid rows get their own, narrower tables (not done).
 
     python -m benchmarks.pair_census
 
