@@ -1,6 +1,6 @@
 """Validation report: run cases against their data and write docs/validation.md.
 
-    python -m benchmarks.validation_report [--quick] [--only CASE ...]
+    python -m benchmarks.validation_report [--quick] [--only CASE ...] [--no-study | --study-only]
 
 Each entry runs `jisph.simulate` at the stated resolution and end time, writes its outputs into
 docs/validation/<case>/ (CSV, plots, run.json) and a row of the report (eq. (22) mean and max
@@ -84,7 +84,9 @@ def resolution_study():
         rows.append(dict(dr=dr, stations=r.stations.tolist(), t=r.t.tolist(),
                          levels=r.station_levels.tolist(), wall_s=r.wall_time,
                          steps=r.simulation.steps, stopped=None if r.error is None else
-                         str(r.error)))
+                         str(r.error),
+                         run_at=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                         revision=_revision()))
     # difference between successive resolutions, per station, on the common sample times
     for a, b in zip(rows, rows[1:]):
         la, lb = np.asarray(a["levels"]), np.asarray(b["levels"])
@@ -116,7 +118,9 @@ def write_markdown(rows, study, path):
     if study:
         lines += ["", f"## Resolution study: {STUDY[0]} to t = {STUDY[2]} s", "",
                   "Mean absolute difference of the station levels to the next coarser "
-                  "spacing (m), over the common sample times:", "",
+                  "spacing (m), over the common sample times. Run "
+                  f"{study[0].get('run_at', 'in or before the report of c5bb33b')}, "
+                  f"{study[0].get('revision', 'β = 0.94')}:", "",
                   "| dr (m) | wall (s) | steps | " + " | ".join(
                       f"x = {x:+.2f} m" for x in study[0]["stations"]) + " |",
                   "|---" * (3 + len(study[0]["stations"])) + "|"]
@@ -133,13 +137,17 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="one short run (smoke check)")
     ap.add_argument("--only", nargs="*", help="run only these cases")
     ap.add_argument("--no-study", action="store_true", help="skip the resolution study")
+    ap.add_argument("--study-only", action="store_true",
+                    help="rerun only the resolution study, keeping the rows of the last report")
     args = ap.parse_args(argv)
     runs = QUICK if args.quick else RUNS
-    if args.only:
+    if args.study_only:
+        args.only = []
+    if args.only is not None:
         runs = [r for r in runs if r[0] in args.only]
     rows, study_old = [], None
     old = DOCS / "validation.json"
-    if args.only and old.exists():  # rerun some cases: keep the other rows of the last report
+    if args.only is not None and old.exists():  # keep the other rows of the last report
         prev = json.loads(old.read_text())
         rows = [r for r in prev["runs"] if r["case"] not in args.only]
         study_old = prev.get("study")
@@ -148,7 +156,8 @@ def main(argv=None):
         rows.append(run_one(case, over, why))
         print(f"{case} {over}: {time.perf_counter() - t0:.0f} s", flush=True)
         write_markdown(rows, None, DOCS / "validation.md")
-    study = study_old if (args.quick or args.no_study or args.only) else resolution_study()
+    keep_study = args.quick or args.no_study or (args.only and not args.study_only)
+    study = study_old if keep_study else resolution_study()
     write_markdown(rows, study, DOCS / "validation.md")
     (DOCS / "validation.json").write_text(json.dumps(dict(machine=_machine(), runs=rows,
                                                           study=study), indent=1))
