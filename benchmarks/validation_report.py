@@ -35,6 +35,8 @@ RUNS = [
     ("soares_frazao_2002", {"dr": 0.00833, "t_end": 3.7}, "pool/dr = 3, to t = 3.7 s"),
 ]
 QUICK = [("martin_moyce_1952", {"t_end": 0.2}, "smoke"), ]
+# what rows of reports older than the run/revision columns say about themselves
+OLD_RUN, OLD_REVISION = "in or before the report of c5bb33b", "β = 0.94"
 STUDY = ("ozmen_cagatay_2014", (0.05, 0.025, 0.0125), 2.0)  # h0/5, h0/10, h0/20  # spacings, end time (s)
 
 
@@ -58,10 +60,17 @@ def _revision() -> str:
         return "unknown"
 
 
+def _provenance() -> dict:
+    """When a run starts and from which commit (taken at its start, not after it)."""
+    return dict(run_at=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                revision=_revision())
+
+
 def run_one(case, over, why):
     import jisph
     from jisph._report import write_outputs
 
+    started = _provenance()
     out = DOCS / "validation" / (case + "".join(f"_{k}{v}" for k, v in over.items()))
     r = jisph.simulate(case, raise_on_stop=False, **over)
     summary = write_outputs(r, out)
@@ -69,9 +78,7 @@ def run_one(case, over, why):
                 n_particles=summary["n_particles"], n_fluid=summary["n_fluid"],
                 steps=summary["steps"], wall_s=summary["wall_s"], cg_mean=summary["cg_mean"],
                 stopped=summary["stopped"], comparisons=summary["comparisons"],
-                lost=summary["lost_particles"], out=str(out.relative_to(ROOT)),
-                run_at=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                revision=_revision())
+                lost=summary["lost_particles"], out=str(out.relative_to(ROOT)), **started)
 
 
 def resolution_study():
@@ -80,13 +87,12 @@ def resolution_study():
     case, spacings, t_end = STUDY
     rows = []
     for dr in spacings:
+        started = _provenance()
         r = jisph.simulate(case, dr=dr, t_end=t_end, raise_on_stop=False)
         rows.append(dict(dr=dr, stations=r.stations.tolist(), t=r.t.tolist(),
                          levels=r.station_levels.tolist(), wall_s=r.wall_time,
                          steps=r.simulation.steps, stopped=None if r.error is None else
-                         str(r.error),
-                         run_at=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                         revision=_revision()))
+                         str(r.error), **started))
     # difference between successive resolutions, per station, on the common sample times
     for a, b in zip(rows, rows[1:]):
         la, lb = np.asarray(a["levels"]), np.asarray(b["levels"])
@@ -113,14 +119,14 @@ def write_markdown(rows, study, path):
                 f"{r['dr']:g} m, {r['why']} | {r['n_particles']} ({r['n_fluid']}) | "
                 f"{r['t_end']:.3g} | {r['steps']} | {r['wall_s']:.0f} | {r['cg_mean']:.0f} | "
                 f"{c['name']} | {c['n']} | {100 * c['mean']:.1f} % | {100 * c['max']:.1f} % | "
-                f"{r['stopped'] or 'no'} | {r.get('run_at', 'in or before the report of c5bb33b')}, "
-                f"{r.get('revision', 'β = 0.94')} |")
+                f"{r['stopped'] or 'no'} | {r.get('run_at', OLD_RUN)}, "
+                f"{r.get('revision', OLD_REVISION)} |")
     if study:
         lines += ["", f"## Resolution study: {STUDY[0]} to t = {STUDY[2]} s", "",
                   "Mean absolute difference of the station levels to the next coarser "
                   "spacing (m), over the common sample times. Run "
-                  f"{study[0].get('run_at', 'in or before the report of c5bb33b')}, "
-                  f"{study[0].get('revision', 'β = 0.94')}:", "",
+                  f"{study[0].get('run_at', OLD_RUN)}, "
+                  f"{study[0].get('revision', OLD_REVISION)}:", "",
                   "| dr (m) | wall (s) | steps | " + " | ".join(
                       f"x = {x:+.2f} m" for x in study[0]["stations"]) + " |",
                   "|---" * (3 + len(study[0]["stations"])) + "|"]
@@ -140,6 +146,9 @@ def main(argv=None):
     ap.add_argument("--study-only", action="store_true",
                     help="rerun only the resolution study, keeping the rows of the last report")
     args = ap.parse_args(argv)
+    if args.study_only and (args.only is not None or args.no_study or args.quick):
+        ap.error("--study-only reruns the resolution study alone: it cannot be combined with "
+                 "--only, --no-study or --quick")
     runs = QUICK if args.quick else RUNS
     if args.study_only:
         args.only = []
