@@ -12,8 +12,14 @@ the same simulated time) with one static choice flipped:
   the outfall) against all of it active: parked particles have no pairs, but they still hold
   their slots in the fixed-size arrays.
 
-Not implemented, so not measured: static wall-wall pairs kept from step to step (every step
-rebuilds the pair table of all particles from the neighbour list).
+- solid rows: walls and dummies never move, so the terms only fluid needs (the viscous pairs
+  of eq. 9 on the wide jax-md table, the pressure gradient (6), the wall guard) run on the
+  fluid rows alone (`NeighborSpec.fluid_rows`, set by every scene builder) against all rows
+  (`fluid_rows=None`), for the hump (38 % solid) and Martin & Moyce (a/dr = 10, 75 % solid).
+
+Not implemented, so not measured: the PPE's solid-solid pairs kept from step to step (the
+density, the PPE assembly and the mat-vec still run on every row: a wall row of A = Eᵀ L E
+sums its dummies' rows, so those rows are needed, and their pairs are rebuilt each step).
 Writes benchmarks/results/specialisation.json.
 """
 
@@ -73,6 +79,10 @@ def main():
     parked = dataclasses.replace(base, state=st.replace(
         position=jnp.asarray(x, st.position.dtype), active=jnp.asarray(active)))
     pairs["inactive particles (75 % of the fluid parked)"] = (base, parked)
+    for label, sc in (("hump", base),
+                      ("Martin & Moyce", jisph.load_case("martin_moyce_1952").build())):
+        every = dataclasses.replace(sc, spec=dataclasses.replace(sc.spec, fluid_rows=None))
+        pairs[f"solid rows skip the fluid-only terms ({label})"] = (every, sc)
     for name, (with_, without) in pairs.items():
         a, b = time_per_step(with_), time_per_step(without)
         res[name] = dict(with_term=a, without_term=b,

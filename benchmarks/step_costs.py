@@ -86,9 +86,11 @@ def measure(n_target, dtype):
     def density_visc(idx, x, u):
         p0 = ops.pairs(idx, x, h)
         rho = ops.summation_density(p0, m, h)
+        rho = jnp.concatenate([rho, jnp.full((n - rho.shape[0],), float(params.rho0))])
         return ops.viscous_acceleration(p0, m, u, rho, params.mu, eta)
 
-    dens = timeit(jax.jit(density_visc), sim.nbrs.idx, st.position, st.velocity)
+    nf = spec.fluid_rows or n  # the step runs the fluid-only terms on the fluid rows
+    dens = timeit(jax.jit(density_visc), sim.nbrs.idx[:nf], st.position, st.velocity)
 
     def prune_rho(idx, x, act):
         i2, _ = nb.prune(idx, x, act, 2 * h, sim.pair_capacity)
@@ -137,7 +139,7 @@ def measure(n_target, dtype):
         p = ops.pairs(i2, x, h)
         return ops.pressure_gradient(p, m, pr, rho_)
 
-    corr = timeit(jax.jit(correct), idx2, st.position, st.pressure, rho)
+    corr = timeit(jax.jit(correct), idx2[:nf], st.position, st.pressure, rho)
 
     # the same (unreduced) Laplacian as a scipy CSR matrix, mat-vec timed in the same run
     import scipy.sparse as sp

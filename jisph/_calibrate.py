@@ -344,6 +344,7 @@ class Rollout:
                              K.SUPPORT * h)
         self.pair_capacity = min(int(math.ceil(n_pair * capacity_factor)) + 2,
                                  self.nbrs.idx.shape[1])
+        nb.check_fluid_rows(self.spec, state)
         self.state = state
         self._build_step(segment_length, inner_checkpoint)
 

@@ -355,6 +355,7 @@ class Ensemble:
             states = _tree_stack([scene.state] * self.n)
         if int(np.shape(states.time)[0]) != self.n:
             raise ValueError(f"states has {np.shape(states.time)[0]} members, params {self.n}")
+        nb.check_fluid_rows(self.spec, states)
         self._state = self._pad(states, pad)
         self._params = self._pad(params_batch, pad)
         self.stopped = np.zeros(self.n_padded, bool)

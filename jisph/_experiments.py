@@ -181,8 +181,9 @@ def stack_scenes(scenes: Sequence) -> SceneBatch:
     hi = np.max([np.asarray(sc.spec.origin) + np.asarray(sc.spec.box) for sc in scenes], axis=0)
     lo = np.minimum(lo, lattice.min(axis=0) - margin)
     hi = np.maximum(hi, lattice.max(axis=0) + margin)
+    # rows from F on are solids or inactive padding: neither needs the fluid-only terms
     spec = dataclasses.replace(scenes[0].spec, origin=tuple(float(v) for v in lo),
-                               box=tuple(float(v) for v in hi - lo))
+                               box=tuple(float(v) for v in hi - lo), fluid_rows=F)
     params = stack_params([sc.params for sc in scenes], dtype)
     return SceneBatch(config, spec, state, params, scenes, F, n_fluid, n_solid, tuple(index))
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -58,6 +59,11 @@ class NeighborSpec:
       skin: jax-md ``dr_threshold``.
       capacity_multiplier: jax-md's head room on the neighbour count at allocation.
       cell_capacity_factor: extra head room on the jax-md cell capacity (see the module note).
+      fluid_rows: with the particles ordered fluid first (as `_geometry.build` orders them),
+        the number of fluid particles: the terms that only fluid needs (viscosity, the
+        pressure gradient, the wall guard, shifting) then run on the pair rows of the first
+        `fluid_rows` particles, and wall and dummy rows, which never move, skip them. None: all
+        rows (any order).
     """
 
     origin: tuple
@@ -66,6 +72,7 @@ class NeighborSpec:
     skin: float
     capacity_multiplier: float = 1.25
     cell_capacity_factor: float = 1.0
+    fluid_rows: Optional[int] = None
 
     def fns(self):
         partition, space = _partition()
@@ -81,6 +88,19 @@ class NeighborSpec:
 
     def shifted(self, position):
         return position - jnp.asarray(self.origin, dtype=position.dtype)
+
+
+def check_fluid_rows(spec: NeighborSpec, state):
+    """Raise if an active fluid particle sits at or after row `spec.fluid_rows` (host)."""
+    if spec.fluid_rows is None:
+        return
+    kind, active = np.asarray(state.kind), np.asarray(state.active)
+    late = np.nonzero((kind[..., spec.fluid_rows:] == 0) & active[..., spec.fluid_rows:])
+    if len(late[-1]):
+        raise ValueError(
+            f"NeighborSpec.fluid_rows = {spec.fluid_rows}, but particle "
+            f"{spec.fluid_rows + int(late[-1][0])} is active fluid: order the particles fluid "
+            "first (as _geometry.build does) or set fluid_rows=None")
 
 
 def allocate(spec: NeighborSpec, position, min_capacity: int = 0, min_cell_capacity: int = 0):

@@ -1,9 +1,11 @@
-"""SPH operators of Farmani et al. (2019), eqs. (5)-(9), on a dense pair table ``pairs[N, K]``.
+"""SPH operators of Farmani et al. (2019), eqs. (5)-(9), on a dense pair table ``pairs[R, K]``.
 
 Every operator is a gather over the table followed by a row sum; padded slots (index N) are
-masked to zero. All particles have the same mass m = ρ0 dr², so every pair coefficient that the
-paper writes symmetrically is symmetric to the last bit (|r_ij| = |r_ji| exactly in floating
-point), which makes the PPE operator exactly symmetric.
+masked to zero. The table may cover only the first R ≤ N particles (the fluid rows, for the
+terms that only fluid needs: see `_neighbors.NeighborSpec.fluid_rows`); per-particle inputs
+are always ``[N]`` and results are ``[R]``. All particles have the same mass m = ρ0 dr², so
+every pair coefficient that the paper writes symmetrically is symmetric to the last bit
+(|r_ij| = |r_ji| exactly in floating point), which makes the PPE operator exactly symmetric.
 """
 
 from __future__ import annotations
@@ -26,12 +28,12 @@ class Pairs:
     """Geometry of the pair table at one set of positions.
 
     Attributes:
-      idx: ``[N, K]`` neighbour indices (padding = N).
-      mask: ``[N, K]`` 1.0 on real pairs, 0.0 on padding.
-      rij: ``[N, K, 2]`` r_i − r_j.
-      r2: ``[N, K]`` |r_ij|².
-      w: ``[N, K]`` W(|r_ij|, h).
-      f: ``[N, K]`` F = W'/r, so ∇_i W_ij = rij · F.
+      idx: ``[R, K]`` neighbour indices (padding = N) of the first R particles.
+      mask: ``[R, K]`` 1.0 on real pairs, 0.0 on padding.
+      rij: ``[R, K, 2]`` r_i − r_j.
+      r2: ``[R, K]`` |r_ij|².
+      w: ``[R, K]`` W(|r_ij|, h).
+      f: ``[R, K]`` F = W'/r, so ∇_i W_ij = rij · F.
     """
 
     idx: jax.Array
@@ -41,6 +43,14 @@ class Pairs:
     w: jax.Array
     f: jax.Array
 
+    @property
+    def rows(self) -> int:
+        return self.idx.shape[0]
+
+    def head(self, rows: int) -> "Pairs":
+        """The table of the first `rows` particles (a static slice)."""
+        return jax.tree_util.tree_map(lambda a: a[:rows], self)
+
 
 jax.tree_util.register_dataclass(Pairs, data_fields=["idx", "mask", "rij", "r2", "w", "f"],
                                  meta_fields=[])
@@ -49,7 +59,7 @@ jax.tree_util.register_dataclass(Pairs, data_fields=["idx", "mask", "rij", "r2",
 def pairs(idx, position, h) -> Pairs:
     n = position.shape[0]
     mask = (idx < n).astype(position.dtype)
-    rij = position[:, None, :] - gather(position, idx)
+    rij = position[: idx.shape[0], None, :] - gather(position, idx)
     r2 = jnp.sum(rij * rij, axis=-1) * mask
     r = K.safe_norm(r2)
     w = K.w(r, h) * mask
@@ -65,7 +75,7 @@ def summation_density(p: Pairs, m, h):
 def pressure_gradient(p: Pairs, m, pressure, rho):
     """(1/ρ_i)∇P_i = Σ_j m (P_j/ρ_j² + P_i/ρ_i²) ∇_i W_ij (eq. 6). Returns ``[N, 2]``."""
     a = pressure / rho**2
-    coef = m * (gather(a, p.idx) + a[:, None]) * p.f
+    coef = m * (gather(a, p.idx) + a[: p.rows, None]) * p.f
     return jnp.sum(coef[..., None] * p.rij, axis=1)
 
 
@@ -79,13 +89,14 @@ def divergence(p: Pairs, m, velocity, rho, form: str = "difference"):
     """
     uj = gather(velocity, p.idx)
     if form == "difference":
-        du = uj - velocity[:, None, :]
-        return m / rho * jnp.sum(jnp.sum(du * p.rij, axis=-1) * p.f, axis=1)
+        du = uj - velocity[: p.rows, None, :]
+        return m / rho[: p.rows] * jnp.sum(jnp.sum(du * p.rij, axis=-1) * p.f, axis=1)
     if form == "paper":
         rho_j = jnp.where(p.mask > 0, gather(rho, p.idx), 1.0)
-        s = velocity[:, None, :] / rho[:, None, None] ** 2 + uj / rho_j[..., None] ** 2
+        r = p.rows
+        s = velocity[:r, None, :] / rho[:r, None, None] ** 2 + uj / rho_j[..., None] ** 2
         s = s * p.mask[..., None]
-        return m * rho * jnp.sum(jnp.sum(s * p.rij, axis=-1) * p.f, axis=1)
+        return m * rho[:r] * jnp.sum(jnp.sum(s * p.rij, axis=-1) * p.f, axis=1)
     raise ValueError(f"divergence form must be 'difference' or 'paper', got {form!r}")
 
 
@@ -94,10 +105,10 @@ def normal_divergence(p: Pairs, m, velocity, rho, normal):
     (1/ρ_i) Σ_j m ((u_j − u_i)·n_i)(n_i·∇_i W_ij). For wall rows (n_i the wall normal) it
     keeps what compresses or opens the fluid against the wall and drops tangential sliding
     past the discrete wall particles."""
-    du = gather(velocity, p.idx) - velocity[:, None, :]
-    n = normal[:, None, :]
+    du = gather(velocity, p.idx) - velocity[: p.rows, None, :]
+    n = normal[: p.rows, None, :]
     dn = jnp.sum(du * n, axis=-1) * jnp.sum(n * p.rij, axis=-1)
-    return m / rho * jnp.sum(dn * p.f, axis=1)
+    return m / rho[: p.rows] * jnp.sum(dn * p.f, axis=1)
 
 
 def laplacian_weights(p: Pairs, m, rho, eta):
@@ -105,7 +116,7 @@ def laplacian_weights(p: Pairs, m, rho, eta):
 
     a_ij = −8 m / (ρ_i + ρ_j)² · r_ij·∇_i W_ij / (|r_ij|² + η²); r_ij·∇_i W_ij = |r_ij|² F ≤ 0.
     """
-    rho_sum = rho[:, None] + gather(rho, p.idx)
+    rho_sum = rho[: p.rows, None] + gather(rho, p.idx)
     rho_sum = jnp.where(p.mask > 0, rho_sum, 1.0)
     return -8.0 * m * p.r2 * p.f / (rho_sum**2 * (p.r2 + eta**2))
 
@@ -117,7 +128,7 @@ def viscous_acceleration(p: Pairs, m, velocity, rho, mu, eta):
     Wall and dummy velocities are zero, which imposes no slip.
     """
     a = laplacian_weights(p, m, rho, eta)
-    du = velocity[:, None, :] - gather(velocity, p.idx)
+    du = velocity[: p.rows, None, :] - gather(velocity, p.idx)
     return -mu * jnp.sum(a[..., None] * du, axis=1)
 
 

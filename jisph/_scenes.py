@@ -13,7 +13,7 @@ import numpy as np
 from . import _geometry as geo
 from . import _kernels as K
 from ._neighbors import NeighborSpec
-from ._state import Params
+from ._state import Kind, Params
 from ._step import SceneConfig, initial_state
 
 
@@ -69,7 +69,15 @@ def neighbor_spec(geometry: geo.Geometry, params: Params, config: SceneConfig,
         lo[1] = min(lo[1], y0 - rows * spacing - margin)
     hi[1] += headroom
     return NeighborSpec(origin=tuple(float(v) for v in lo), box=tuple(float(v) for v in hi - lo),
-                        r_cutoff=float(r_cut), skin=float(config.skin * dr))
+                        r_cutoff=float(r_cut), skin=float(config.skin * dr),
+                        fluid_rows=fluid_rows(geometry.kind))
+
+
+def fluid_rows(kind):
+    """The fluid count when the particles are ordered fluid first, else None (all rows)."""
+    fluid = np.asarray(kind) == int(Kind.FLUID)
+    n = int(np.sum(fluid))
+    return n if bool(np.all(fluid[:n])) else None
 
 
 def _params(params, depth, dtype, **over):

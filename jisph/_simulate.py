@@ -114,6 +114,7 @@ class Simulation:
                  solve=None, pair_capacity: Optional[int] = None,
                  neighbor_capacity: Optional[int] = None):
         self.config, self.spec, self.params = config, spec, params
+        nb.check_fluid_rows(spec, state)
         self.state = state
         self.chunk_steps = int(chunk_steps)
         self.solve = solve

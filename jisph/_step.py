@@ -13,7 +13,9 @@
 
 `SceneConfig` holds the static choices (decided at trace time: a scene without viscosity never
 traces the viscous stage, one without an open end never traces the outflow stage). `Params`
-(calibratable physics) is an argument of the step, so a new β or μ never recompiles.
+(calibratable physics) is an argument of the step, so a new β or μ never recompiles. Walls and
+dummies never move, so the terms only fluid needs (viscosity, the pressure gradient, the wall
+guard, shifting) run on the fluid rows of the pair tables alone (`NeighborSpec.fluid_rows`).
 """
 
 from __future__ import annotations
@@ -276,6 +278,17 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
     dr = config.dr
     step_limit = config.max_step_displacement * dr
 
+    def fluid_part(a, nf):
+        """Rows of the fluid-only terms (see NeighborSpec.fluid_rows)."""
+        return a if nf == a.shape[0] else a[:nf]
+
+    def full(a_rows, n):
+        """Pad fluid-row results with zeros for the solid rows (which never move)."""
+        pad = n - a_rows.shape[0]
+        if pad == 0:
+            return a_rows
+        return jnp.concatenate([a_rows, jnp.zeros((pad,) + a_rows.shape[1:], a_rows.dtype)])
+
     def step(carry, params: Params, t_target):
         state, nbrs, code = carry
         # towards an output time, split the last two steps' worth evenly: no step shorter than
@@ -290,6 +303,8 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         fluid = (state.kind == Kind.FLUID) & state.active  # inactive fluid never moves again
         solid = state.kind != Kind.FLUID
         x, u = state.position, state.velocity
+        n = x.shape[0]
+        nf = n if spec.fluid_rows is None else int(spec.fluid_rows)
 
         with jax.named_scope("neighbours"):
             nbrs = nb.update(spec, nbrs, x)
@@ -298,10 +313,11 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         with jax.named_scope("predict"):
             acc = jnp.broadcast_to(gvec, u.shape)
             if config.viscosity:
-                p0 = ops.pairs(nbrs.idx, x, h)
-                rho_n = ops.summation_density(p0, m, h)  # (12)
+                p0 = ops.pairs(fluid_part(nbrs.idx, nf), x, h)  # fluid rows only
+                rho_n = full(ops.summation_density(p0, m, h), n)  # (12)
                 rho_n = jnp.where(solid, state.rho_ref, rho_n)
-                acc = acc + ops.viscous_acceleration(p0, m, u, rho_n, params.mu, eta)  # (13)
+                acc = acc + full(ops.viscous_acceleration(p0, m, u, rho_n, params.mu, eta),
+                                 n)  # (13)
             u_star = jnp.where(fluid[:, None], u + acc * dt, 0.0)  # (14)
             x_star = jnp.where(fluid[:, None], x + u_star * dt, x)  # (15)
             moved = jnp.max(jnp.where(fluid, jnp.sum((x_star - x) ** 2, axis=1), 0.0))
@@ -333,10 +349,12 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             code = code | jnp.where(info.converged, 0, int(Code.CG_NOT_CONVERGED))
 
         with jax.named_scope("correct"):
-            grad_p = ops.pressure_gradient(pr, m, pressure, rho_op)  # (6)
+            pf = pr.head(nf) if nf < n else pr  # the fluid rows
+            grad_p = full(ops.pressure_gradient(pf, m, pressure, rho_op), n)  # (6)
             u_new = jnp.where(fluid[:, None], u_star - grad_p * dt, 0.0)  # (18), (20)
             if config.wall_guard:
-                u_new = _wall_guard(pr, u_new, state.kind, state.normal, fluid, 0.5 * dr)
+                u_new = full(_wall_guard(pf, u_new, state.kind, state.normal, fluid,
+                                         0.5 * dr), n)
             x_new = jnp.where(fluid[:, None], x + 0.5 * (u_new + u) * dt, x)  # (21)
 
         guarded = jnp.zeros((), jnp.int32)
@@ -346,7 +364,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
 
         if config.shifting:
             with jax.named_scope("shift"):
-                grad_c = ops.concentration_gradient(pr, m, rho_op, h, dr)
+                grad_c = full(ops.concentration_gradient(pf, m, rho_op, h, dr), n)
                 shift = -params.shift_coefficient * h * h * grad_c
                 surf = (s < 0.5)[:, None]
                 nrm = grad_c / jnp.sqrt(jnp.sum(grad_c**2, axis=1, keepdims=True) + 1e-30)
@@ -453,10 +471,13 @@ def _wall_guard(pr, u, kind, normal, fluid, d_min, passes: int = 2):
     the 22° slope of tests/data/drain.toml, at exactly zero speed). The second pass is for
     corners, where one normal does not hold both walls. (A PySPH dam-break blow-up once
     blamed on a single-normal form was the free-surface flicker at β = 0.94; see Params.beta.)
+    Returns the velocities of the table's rows, ``[R, 2]``.
     """
+    r = pr.rows  # the table may cover only the first (fluid) rows
+    u, fluid = u[:r], fluid[:r]
     wall_j = ops.gather(kind, pr.idx) == Kind.WALL
     close = wall_j & (pr.r2 < d_min * d_min) & (pr.mask > 0) & fluid[:, None]
-    n = ops.gather(normal, pr.idx)  # [N, K, 2]
+    n = ops.gather(normal, pr.idx)  # [R, K, 2]
     for _ in range(passes):
         un = jnp.where(close, jnp.sum(u[:, None, :] * n, axis=-1), 0.0)  # into the solid > 0
         k = jnp.argmax(un, axis=1)

@@ -203,3 +203,40 @@ def test_normal_wall_source_drops_only_tangential_sliding():
             assert np.max(np.abs(nrm)) < 1e-12 * np.max(np.abs(full))
         else:
             np.testing.assert_allclose(nrm, full, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("shifting", [False, True])
+def test_fluid_rows_skip_solids_and_change_nothing(shifting):
+    """The fluid-only terms (viscosity, pressure gradient, wall guard, shifting) on the fluid
+    rows alone give the same trajectory as on every row: to the last bit with the defaults;
+    with shifting XLA fuses the shift differently and the positions differ by rounding
+    (measured 4e-17 m after 120 steps)."""
+    import dataclasses
+
+    scene = jisph.column_collapse(a=0.05, dr=0.005, shifting=shifting)
+    n_fluid = int(np.sum(np.asarray(scene.state.kind) == int(jisph.Kind.FLUID)))
+    assert scene.spec.fluid_rows == n_fluid < len(scene.state.kind)
+    runs = []
+    for rows in (n_fluid, None):
+        s = dataclasses.replace(scene, spec=dataclasses.replace(scene.spec, fluid_rows=rows))
+        sim = s.simulation(chunk_steps=32)
+        state = sim.advance(0.06)
+        runs.append((sim.steps, np.asarray(state.position), np.asarray(state.pressure)))
+    assert runs[0][0] == runs[1][0] > 50
+    if shifting:
+        assert np.abs(runs[0][1] - runs[1][1]).max() < 1e-14
+        assert np.abs(runs[0][2] - runs[1][2]).max() < 1e-9 * np.abs(runs[1][2]).max()
+    else:
+        assert np.array_equal(runs[0][1], runs[1][1])
+        assert np.array_equal(runs[0][2], runs[1][2])
+    moved = np.abs(runs[0][1] - np.asarray(scene.state.position)).max()
+    assert moved > 0.005  # the column did collapse
+
+
+def test_fluid_rows_refuse_fluid_after_the_solids():
+    import dataclasses
+
+    scene = jisph.column_collapse(a=0.05, dr=0.005)
+    bad = dataclasses.replace(scene.spec, fluid_rows=scene.spec.fluid_rows - 1)
+    with pytest.raises(ValueError, match="fluid_rows = 199.*particle 199 is active fluid"):
+        jisph.Simulation(scene.config, bad, scene.state, scene.params)
