@@ -2,8 +2,9 @@
 
     python -m benchmarks.specialisation
 
-Each comparison times the same scene's scanned steps (after compilation, best of 3 windows of
-the same simulated time) with one static choice flipped:
+Each comparison times the same scene's scanned steps with one static choice flipped: the same
+compiled chunk (0.1 s of simulated time from the state at t = 0.05 s) rerun 9 times per
+variant, alternating between the two, median seconds per step:
 
 - viscosity: `SceneConfig(viscosity=False)` leaves the pairs and the viscous sum of eq. (9)
   out of the trace (the density (12) and the viscous term (13) of stage 1);
@@ -37,18 +38,40 @@ import numpy as np
 OUT = pathlib.Path(__file__).resolve().parent / "results"
 
 
-def time_per_step(scene, window=0.05, repeats=3):
+def chunk_timer(scene, warm=0.05, window=0.1):
+    """A closure that reruns the same scanned chunk (the steps from t = `warm` over `window`
+    of simulated time, from the same state) and returns its seconds per step."""
+    import jax
+
     sim = scene.simulation(chunk_steps=64)
-    sim.advance(window)  # compile and warm up
-    best = None
-    for k in range(repeats):
-        s0, w0 = sim.steps, sim.wall_time
-        sim.advance(window * (k + 2))
-        per = (sim.wall_time - w0) / max(1, sim.steps - s0)
-        best = per if best is None else min(best, per)
-    return dict(s_per_step=best, steps=sim.steps, n=int(scene.state.n),
+    sim.advance(warm)  # compile, allocate, and reach a moving flow
+    chunk = sim._chunk()
+    args = (sim.state, sim.nbrs, sim.params,
+            jax.numpy.asarray(warm + window, sim.state.time.dtype))
+    out = jax.block_until_ready(chunk(*args))
+    steps = int(np.sum(np.asarray(out[3].taken)))
+    info = dict(steps=steps, n=int(scene.state.n),
                 n_active_fluid=int(np.sum(np.asarray(sim.state.active)
                                           & (np.asarray(sim.state.kind) == 0))))
+
+    def run():
+        t0 = time.perf_counter()
+        jax.block_until_ready(chunk(*args))
+        return (time.perf_counter() - t0) / steps
+
+    return run, info
+
+
+def paired(with_, without, repeats=9):
+    """Median seconds per step of each variant, timed alternately (A B A B ...) so that the
+    machine's drift falls on both."""
+    (ra, ia), (rb, ib) = chunk_timer(with_), chunk_timer(without)
+    ta, tb = [], []
+    for _ in range(repeats):
+        ta.append(ra())
+        tb.append(rb())
+    return (dict(ia, s_per_step=float(np.median(ta)), all=ta),
+            dict(ib, s_per_step=float(np.median(tb)), all=tb))
 
 
 def main():
@@ -63,7 +86,10 @@ def main():
     pairs = {}
     pairs["viscosity"] = (base, dataclasses.replace(
         base, config=dataclasses.replace(base.config, viscosity=False)))
-    closed = jisph.load_case("ozmen_cagatay_2014", dr=0.025, **{"geometry.closed_end": True})
+    # the closed channel has 3057 particles, past the two-level threshold of "auto" (3000):
+    # Jacobi in both, so that only the open end differs
+    closed = jisph.load_case("ozmen_cagatay_2014", dr=0.025, **{"geometry.closed_end": True,
+                                                                 "solver.preconditioner": "jacobi"})
     pairs["open end"] = (base, closed.build())
     # most of the reservoir parked, as if it had left through the outfall
     st = base.state
@@ -84,7 +110,7 @@ def main():
         every = dataclasses.replace(sc, spec=dataclasses.replace(sc.spec, fluid_rows=None))
         pairs[f"solid rows skip the fluid-only terms ({label})"] = (every, sc)
     for name, (with_, without) in pairs.items():
-        a, b = time_per_step(with_), time_per_step(without)
+        a, b = paired(with_, without)
         res[name] = dict(with_term=a, without_term=b,
                          saving=1.0 - b["s_per_step"] / a["s_per_step"])
         print(f"{name}: {a['s_per_step'] * 1e3:.2f} ms -> {b['s_per_step'] * 1e3:.2f} ms per step "
