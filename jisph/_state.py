@@ -104,7 +104,8 @@ class Params:
       eta_over_h: η/h of eqs. (8), (9) (paper: 0.1).
       surface_width: ε of the smooth free-surface indicator, as a fraction of ρ0 (used only when
         the scene asks for the smooth indicator; the hard rule (11) is ε → 0).
-      source_relaxation: α of the mixed PPE source (weight of the density-invariant term).
+      source_relaxation: α of the "mixed" and "compression" PPE sources (weight of the
+        density-invariant term).
       u_ref: velocity floor (m/s) in eq. (10), guarding v_max = 0 at start; typically sqrt(g H).
       shift_coefficient: A of the particle shift δr = −A h² ∇C per step (Lind et al. 2012).
     """

@@ -35,7 +35,7 @@ from ._pressure import (PPESystem, ProjectionSystem, aggregates, coarse_layout,
 from ._results import Code
 from ._state import Kind, ParticleState, Params
 
-SOURCES = ("mixed", "density_invariant", "divergence_free")
+SOURCES = ("mixed", "density_invariant", "divergence_free", "compression")
 DIVERGENCE_FORMS = ("difference", "paper")
 SURFACE_RULES = ("hard", "smooth")
 LAPLACIANS = ("projection", "brookshaw")
@@ -75,6 +75,15 @@ class SceneConfig:
         the free surface into tension (their summation density is 0.997 ρ0, above β ρ0) and
         blows up within 0.5 s; "mixed" with the projection operator excites its near-null
         (particle-scale) modes and blows up in one step; "divergence_free" stays bounded.
+        "compression" is "mixed" with the density term on compressed particles only,
+        ∇·u*/Δt + α min(ρ0 − ρ*, 0)/(ρ0 Δt²) (the clamp of the density error to compression
+        that IISPH and position-based fluids use): it pushes apart particles that collapse
+        onto each other and never pulls the under-dense rows at a free surface into tension.
+        Measured on Martin & Moyce at β = 0.96: with "divergence_free" the a/dr = 20 run of
+        the case file blows up at t = 0.38 s (four particles of the thin film behind the front
+        on one spot, ρ* = 1.22 ρ0, P = −0.54 MPa, one at 12.8 m/s) and a/dr = 40 at
+        0.379 s; with "compression" (α = 0.05) both run through (front error 8.1 % and
+        10.0 %). Not the default yet: the validation cases have not been rerun with it.
       laplacian: the PPE operator. "brookshaw" (default) is eq. (8) as printed; "projection"
         is D(G P) with the gradient (6) and its adjoint divergence, an exact discrete
         projection (see `_pressure.ProjectionSystem`). Measured: the projection leaves a still
@@ -495,15 +504,17 @@ def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, 
     """
     solid = state.kind != Kind.FLUID
     rhs = jnp.zeros_like(rho_star)
-    if config.source in ("mixed", "divergence_free"):
+    if config.source in ("mixed", "divergence_free", "compression"):
         div = ops.divergence(pr, m, u_star, rho_op, config.divergence_form)
         if config.wall_source == "normal":
             div = jnp.where(solid, ops.normal_divergence(pr, m, u_star, rho_op, state.normal),
                             div)
         rhs = rhs + div / dt
-    if config.source in ("mixed", "density_invariant"):
+    if config.source in ("mixed", "density_invariant", "compression"):
         alpha = 1.0 if config.source == "density_invariant" else params.source_relaxation
         drho = (state.rho_ref - rho_star) / (state.rho_ref * dt * dt)  # (19)
+        if config.source == "compression":
+            drho = jnp.minimum(drho, 0.0)  # compressed particles only
         rhs = rhs + alpha * jnp.where(solid, 0.0, drho)  # solids: their support is partial
     if config.laplacian == "brookshaw":
         a = ops.laplacian_weights(pr, m, rho_op, eta)  # (8)

@@ -191,3 +191,33 @@ def test_two_level_solve_vmaps_and_differentiates(two_level):
     v = jnp.asarray(np.random.default_rng(0).normal(size=b.shape)) * (system.s > 0)
     fd = (f(b + 1e-6 * v) - f(b - 1e-6 * v)) / 2e-6
     assert float(jax.grad(f)(b) @ v) == pytest.approx(float(fd), rel=1e-4)
+
+
+def test_compression_source_is_the_density_term_of_compressed_particles_only():
+    """source="compression" adds α (ρ0 − ρ*)/(ρ0 Δt²) where ρ* > ρ0 and nothing elsewhere: on
+    fluid rows its right-hand side differs from "divergence_free" by the positive part of the
+    "mixed" one's difference (b = −s (rhs), and the density term is −s α (ρ0 − ρ*)/(ρ0 Δt²))."""
+    import dataclasses
+
+    scene = jisph.column_collapse(a=0.05, dr=0.005, tank_length=0.2)
+    sim = scene.simulation(chunk_steps=16)
+    sim.advance(0.02)
+    b = {}
+    for source in ("divergence_free", "mixed", "compression"):
+        seen = {}
+
+        def recording(system, rhs, x0):
+            seen.update(b=rhs)
+            return jisph.dense_solve(system, rhs)
+
+        config = dataclasses.replace(scene.config, source=source)
+        step = jisph.make_step(config, scene.spec, sim.pair_capacity, solve=recording)
+        step((sim.state, sim.nbrs, jnp.asarray(0, jnp.int32)), sim.params, jnp.asarray(1.0))
+        b[source] = np.asarray(seen["b"])
+    fluid = np.asarray(scene.state.kind) == int(jisph.Kind.FLUID)
+    d_mixed = (b["mixed"] - b["divergence_free"])[fluid]
+    d_comp = (b["compression"] - b["divergence_free"])[fluid]
+    assert np.sum(d_mixed > 1e-9 * np.abs(d_mixed).max()) > 10  # compressed particles
+    assert np.sum(d_mixed < -1e-9 * np.abs(d_mixed).max()) > 10  # under-dense ones
+    np.testing.assert_allclose(d_comp, np.maximum(d_mixed, 0.0), rtol=1e-9,
+                               atol=1e-12 * np.abs(d_mixed).max())

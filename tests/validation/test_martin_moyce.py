@@ -35,7 +35,10 @@ def test_front_mean_error_within_5_percent(coarse):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, raises=SimulationError, reason="measured: the a/dr = 40 run "
-                   "blows up at t = 0.357 s (β = 0.96; 0.289 s at 0.94). With β = 0.98 it runs "
+                   "blows up at t = 0.379 s (β = 0.96, two-level CG; 0.357 s with Jacobi, "
+                   "0.289 s at β = 0.94); advanced in outputs every 0.005 s instead of every "
+                   "T = 0.1 it passes t = 0.45 s: the blow-up depends on the step sequence. "
+                   "With β = 0.98 it runs "
                    "and the mean change halves (|Z20 - Z10| 0.50 a, |Z40 - Z20| 0.25 a) but the "
                    "largest does not (1.32 a, 1.44 a). At 0.94, with negative pressures clamped "
                    "it runs, but does not converge either: |Z20 - Z10| mean 0.171 a, max 0.28 a; "
