@@ -63,3 +63,22 @@ def test_front_converges_with_resolution(coarse):
     assert all(math.isfinite(r["max"]) for r in runs)
     assert d2.mean() < d1.mean()
     assert d2.max() < d1.max()
+
+
+@pytest.mark.slow
+def test_front_converges_with_resolution_with_the_compression_source():
+    """The same self-convergence check with source="compression" (the density term of the
+    mixed source on compressed particles only), which keeps the a/dr = 40 run from the
+    particle clustering in the thin film that blows up the divergence-free one. Measured:
+    |Z20 - Z10| mean 0.351 a, max 0.989 a; |Z40 - Z20| mean 0.081 a, max 0.289 a; errors
+    against the data 5.4, 8.3, 10.2 % (the finer fronts lead the data more, as above)."""
+    runs = [martin_moyce(a_over_dr=A_OVER_DR_CI, source="compression")]
+    runs += [martin_moyce(a_over_dr=k * A_OVER_DR_CI, T_end=float(runs[0]["T"][-1]),
+                          source="compression") for k in (2, 4)]
+    T = runs[0]["T"][1:]
+    Z = [np.interp(T, r["T"], r["Z"]) for r in runs]
+    d1, d2 = np.abs(Z[1] - Z[0]), np.abs(Z[2] - Z[1])
+    print("a/dr 10->20: mean %.4f max %.4f; 20->40: mean %.4f max %.4f; data error %s"
+          % (d1.mean(), d1.max(), d2.mean(), d2.max(), [round(r["mean"], 4) for r in runs]))
+    assert d2.mean() < 0.5 * d1.mean()
+    assert d2.max() < d1.max()
