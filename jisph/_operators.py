@@ -73,7 +73,7 @@ def summation_density(p: Pairs, m, h):
 
 
 def pressure_gradient(p: Pairs, m, pressure, rho):
-    """(1/ρ_i)∇P_i = Σ_j m (P_j/ρ_j² + P_i/ρ_i²) ∇_i W_ij (eq. 6). Returns ``[N, 2]``."""
+    """(1/ρ_i)∇P_i = Σ_j m (P_j/ρ_j² + P_i/ρ_i²) ∇_i W_ij (eq. 6). Returns ``[R, 2]``."""
     a = pressure / rho**2
     coef = m * (gather(a, p.idx) + a[: p.rows, None]) * p.f
     return jnp.sum(coef[..., None] * p.rij, axis=1)
