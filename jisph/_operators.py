@@ -135,7 +135,7 @@ def viscous_acceleration(p: Pairs, m, velocity, rho, mu, eta):
 def concentration_gradient(p: Pairs, m, rho, h, dr, r_tensile=0.2, n_tensile=4):
     """∇C_i = Σ_j (m/ρ_j) (1 + R (W_ij/W(dr))^n) ∇_i W_ij, Lind et al. (2012), eq. (17)-(18).
 
-    The bracket (R = 0.2, n = 4) is their anti-clustering correction. Returns ``[N, 2]``.
+    The bracket (R = 0.2, n = 4) is their anti-clustering correction. Returns ``[R, 2]``.
     """
     rho_j = jnp.where(p.mask > 0, gather(rho, p.idx), 1.0)
     w_dr = K.w(jnp.asarray(dr, p.w.dtype), h)
