@@ -37,8 +37,8 @@ import numpy as np
 import jisph
 from jisph import _neighbors as nb
 from jisph import _operators as ops
-from jisph._pressure import aggregates, coarse_layout, make_cg_solve
-from jisph._state import Kind
+from jisph._pressure import coarse_layout, make_cg_solve
+from jisph._step import coarse_aggregates
 
 from benchmarks._common import timings
 
@@ -125,13 +125,15 @@ def measure(n_target, dtype):
     solve = jax.jit(make_cg_solve(cfg.cg_rtol, cfg.cg_maxiter))
     cg = timeit(solve, jacobi, rb, rx0)
     cg_its_jacobi = int(solve(jacobi, rb, rx0)[1].iterations)
-    side, n_agg = coarse_layout(n, cfg.coarse_size, dr)
-    unknown = (st.kind != Kind.DUMMY) & st.active
-    agg_fn = jax.jit(lambda xx: aggregates(xx, unknown, side, n_agg))
-    _, n_used = agg_fn(st.position)
-    setup = timeit(jax.jit(lambda sy, xx: jax.scipy.linalg.cho_factor(dataclasses.replace(
-        sy, agg=agg_fn(xx)[0], n_agg=n_agg).coarse_matrix(), lower=True)[0]), jacobi,
-        st.position)
+    side, n_agg = coarse_layout(n, cfg.coarse_size, dr)  # for the report only
+    _, _, n_used = coarse_aggregates(cfg, st, st.position)
+
+    def coarse_setup(sy, xx):  # what the step adds with two-level: aggregates, A_c, Cholesky
+        agg, n_agg_, _ = coarse_aggregates(cfg, st, xx)
+        ac = dataclasses.replace(sy, agg=agg, n_agg=n_agg_).coarse_matrix()
+        return jax.scipy.linalg.cho_factor(ac, lower=True)[0]
+
+    setup = timeit(jax.jit(coarse_setup), jacobi, st.position)
     cg2 = timeit(solve, real, rb, rx0)
     cg_its_two_level = int(solve(real, rb, rx0)[1].iterations)
 

@@ -287,10 +287,6 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
     dr = config.dr
     step_limit = config.max_step_displacement * dr
 
-    def fluid_part(a, nf):
-        """Rows of the fluid-only terms (see NeighborSpec.fluid_rows)."""
-        return a if nf == a.shape[0] else a[:nf]
-
     def full(a_rows, n):
         """Pad fluid-row results with zeros for the solid rows (which never move)."""
         pad = n - a_rows.shape[0]
@@ -322,7 +318,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         with jax.named_scope("predict"):
             acc = jnp.broadcast_to(gvec, u.shape)
             if config.viscosity:
-                p0 = ops.pairs(fluid_part(nbrs.idx, nf), x, h)  # fluid rows only
+                p0 = ops.pairs(nbrs.idx[:nf], x, h)  # fluid rows only
                 rho_n = full(ops.summation_density(p0, m, h), n)  # (12)
                 rho_n = jnp.where(solid, state.rho_ref, rho_n)
                 acc = acc + full(ops.viscous_acceleration(p0, m, u, rho_n, params.mu, eta),
@@ -358,7 +354,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             code = code | jnp.where(info.converged, 0, int(Code.CG_NOT_CONVERGED))
 
         with jax.named_scope("correct"):
-            pf = pr.head(nf) if nf < n else pr  # the fluid rows
+            pf = pr.head(nf)  # the fluid rows
             grad_p = full(ops.pressure_gradient(pf, m, pressure, rho_op), n)  # (6)
             u_new = jnp.where(fluid[:, None], u_star - grad_p * dt, 0.0)  # (18), (20)
             if config.wall_guard:
@@ -495,6 +491,15 @@ def _wall_guard(pr, u, kind, normal, fluid, d_min, passes: int = 2):
         u = u - jnp.maximum(worst, 0.0)[:, None] * nk
     return u
 
+def coarse_aggregates(config, state, position):
+    """The two-level preconditioner's aggregates of the unknowns (fluid and wall particles
+    that are active) at `position`: ``(agg[N], n_agg, n_used)``."""
+    side, n_agg = coarse_layout(state.kind.shape[0], config.coarse_size, config.dr)
+    unknown = (state.kind != Kind.DUMMY) & state.active
+    agg, used = aggregates(lax.stop_gradient(position), unknown, side, n_agg)
+    return agg, n_agg, used
+
+
 def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, dt, m, eta,
                  x_star):
     """The PPE (17)-(19) at the predicted positions `x_star`: ``(system, b, x0, scale)``.
@@ -520,9 +525,7 @@ def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, 
         a = ops.laplacian_weights(pr, m, rho_op, eta)  # (8)
         system = PPESystem(pr.idx, a, s, state.mirror)
         if uses_two_level(config, s.shape[0]):
-            side, n_agg = coarse_layout(s.shape[0], config.coarse_size, config.dr)
-            unknown = (state.kind != Kind.DUMMY) & state.active
-            agg, _ = aggregates(lax.stop_gradient(x_star), unknown, side, n_agg)
+            agg, n_agg, _ = coarse_aggregates(config, state, x_star)
             system = dataclasses.replace(system, agg=agg, n_agg=n_agg)
         return system, -s * system.reduce(rhs), state.pressure, jnp.ones_like(rho_op)
     gm = m * pr.f[..., None] * pr.rij
