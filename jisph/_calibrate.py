@@ -345,6 +345,10 @@ class Rollout:
         self.pair_capacity = min(int(math.ceil(n_pair * capacity_factor)) + 2,
                                  self.nbrs.idx.shape[1])
         nb.check_fluid_rows(self.spec, state)
+        self.solids = None  # walls and dummies never move: their mutual pairs found once
+        if config.static_solid_pairs:
+            self.solids = nb.solid_pairs(self.spec, state, K.SUPPORT * h, config.dr,
+                                         idx=self.nbrs.idx, factor=capacity_factor)
         self.state = state
         self._build_step(segment_length, inner_checkpoint)
 
@@ -380,7 +384,8 @@ class Rollout:
         self.segment_length = max(1, min(int(segment_length), self.n_steps))
         self.inner_checkpoint = bool(inner_checkpoint)
         self._step = make_step(self.config, self.spec, self.pair_capacity,
-                               solve=make_solve(self.config.cg_rtol, self.config.cg_maxiter))
+                               solve=make_solve(self.config.cg_rtol, self.config.cg_maxiter),
+                               solids=self.solids)
         self._jitted = None
 
     # -- the pure function -----------------------------------------------------------------

@@ -57,7 +57,7 @@ from . import _neighbors as nb
 from ._results import FATAL, RECOVERABLE, Code, SimulationError, describe
 from ._simulate import (CapacityWarning, ConvergenceWarning, LostWarning, count_pairs,
                         make_chunk)
-from ._state import ParticleState, Params
+from ._state import Kind, ParticleState, Params
 from ._step import make_step
 
 PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
@@ -379,6 +379,7 @@ class Ensemble:
             pair_capacity = int(math.ceil(n_max * pair_capacity_factor)) + 2
         self._nbrs = self._lists(pos, first=first)
         self.pair_capacity = min(int(pair_capacity), self._nbrs.idx.shape[-1])
+        self.solids = self._solid_pairs(states, first)
 
         if self.devices is not None:
             from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -388,12 +389,13 @@ class Ensemble:
         else:
             self.mesh = self.sharding = None
         self._place()
-        self._initial = (self._state, self._nbrs, self.pair_capacity, self.stopped.copy())
+        self._initial = (self._state, self._nbrs, self.pair_capacity, self.solids,
+                         self.stopped.copy())
 
     def reset(self):
         """Back to the initial states, keeping what was compiled (for repeated timings or a
         new sweep from t = 0): the next `advance` reuses the compiled chunk."""
-        self._state, self._nbrs, self.pair_capacity, stopped = self._initial
+        self._state, self._nbrs, self.pair_capacity, self.solids, stopped = self._initial
         self.stopped = stopped.copy()
         self.errors = [None] * self.n
         self.codes[:] = 0
@@ -441,15 +443,37 @@ class Ensemble:
         self._state, self._nbrs, self._params = put(self._state), put(self._nbrs), put(
             self._params)
 
+    def _solid_pairs(self, states, first):
+        """The static solid-solid pairs shared by every member (`_neighbors.SolidPairs`), or
+        None where the members' walls differ or the scene does not order fluid first."""
+        if not self.config.static_solid_pairs:
+            return None
+        x, kind = np.asarray(states.position), np.asarray(states.kind)
+        solid = kind[0] != int(Kind.FLUID)
+        if not (np.all(kind == kind[0]) and np.all(x[:, solid] == x[0, solid])):
+            return None
+        member = jax.tree_util.tree_map(lambda a: a[0], states)
+        h = float(np.max(np.asarray(self._params.h_over_dr)[: self.n])) * self.config.dr
+        best = nb.solid_pairs(self.spec, member, K.SUPPORT * h, self.config.dr,
+                              idx=first[0].idx)
+        for i in range(1, self.n):  # fluid slots: the most any member needs now
+            sp = nb.solid_pairs(self.spec, member, K.SUPPORT * h, self.config.dr,
+                                idx=first[i].idx)
+            best = best.with_capacities([max(a, b) for a, b in zip(best.capacities,
+                                                                     sp.capacities)])
+        return best
+
     # -- compilation --------------------------------------------------------------------------
     def _key(self):
         return (int(self._nbrs.idx.shape[-1]), int(self._nbrs.cell_list_capacity),
-                int(self.pair_capacity))
+                int(self.pair_capacity),
+                None if self.solids is None else self.solids.capacities)
 
     def _chunk(self):
         key = self._key()
         if key not in self._compiled:
-            step = make_step(self.config, self.spec, self.pair_capacity, solve=self.solve)
+            step = make_step(self.config, self.spec, self.pair_capacity, solve=self.solve,
+                             solids=self.solids)
             chunk = make_chunk(step, self.chunk_steps)
             batched = jax.vmap(chunk, in_axes=(0, 0, 0, 0), axis_name=MEMBERS)
 
@@ -472,6 +496,12 @@ class Ensemble:
         return self._compiled[key]
 
     # -- recovery -----------------------------------------------------------------------------
+    def _grow_pairs(self):
+        """The 2h pair tables (fluid rows, and the solid rows' fluid slots) by `GROWTH`."""
+        self.pair_capacity = int(math.ceil(self.pair_capacity * nb.GROWTH))
+        if self.solids is not None:
+            self.solids = self.solids.grown()
+
     def _grow(self, codes, members, state, nbrs):
         code = int(np.bitwise_or.reduce(codes[members])) & int(RECOVERABLE)
         before = self._key()
@@ -481,11 +511,11 @@ class Ensemble:
             min_k = int(math.ceil(k * nb.GROWTH)) if code & Code.NEIGHBOR_OVERFLOW else k
             min_c = int(math.ceil(cells * nb.GROWTH)) if code & Code.CELL_OVERFLOW else cells
             if code & Code.PAIR_OVERFLOW:
-                self.pair_capacity = int(math.ceil(self.pair_capacity * nb.GROWTH))
+                self._grow_pairs()
                 min_k = max(min_k, self.pair_capacity)
             self._nbrs = self._lists(pos, min_capacity=min_k, min_cell_capacity=min_c)
         else:  # only the pair table: every member's list is still valid at its state
-            self.pair_capacity = int(math.ceil(self.pair_capacity * nb.GROWTH))
+            self._grow_pairs()
             if self.pair_capacity > k:
                 self._nbrs = self._lists(pos, min_capacity=self.pair_capacity,
                                          min_cell_capacity=cells)

@@ -271,6 +271,7 @@ class BatchRollout(Rollout):
             n_pair = max(n_pair, count_pairs(np.asarray(lists[i].idx), pos[i], K.SUPPORT * h))
         self.pair_capacity = min(int(math.ceil(n_pair * capacity_factor)) + 2,
                                  int(nbrs.idx.shape[-1]))
+        self.solids = None  # the experiments' walls differ: one table over all rows
         self._build_step(segment_length, inner_checkpoint)
 
         batched = jax.vmap(self.trajectory, in_axes=(0, 0, 0), axis_name=MEMBERS)

@@ -157,30 +157,179 @@ def grown(spec: NeighborSpec, nbrs, position, code: int):
     return allocate(spec, position, min_capacity=min_k, min_cell_capacity=min_c)
 
 
-def prune(idx, position, include, radius, capacity: int):
+def prune(idx, position, include, radius, capacity: int, start: int = 0, neighbour=None):
     """Pack the pairs closer than `radius` into a table of `capacity` slots per particle.
 
     Args:
-      idx: ``[N, K]`` neighbour indices (padding = N).
+      idx: ``[R, K]`` neighbour indices (padding = N) of the particles from row `start`.
       position: ``[N, 2]`` positions at which distances are measured.
       include: ``[N]`` bool; particles that take part (inactive ones do not).
       radius: traced scalar (2h).
       capacity: static K2.
+      start: (static) the particle of the first row of `idx`.
+      neighbour: optional ``[N]`` bool; only these particles are kept as neighbours.
 
     Returns:
-      ``(pairs[N, K2], overflow)``: pairs padded with N; overflow is True if some particle had
+      ``(pairs[R, K2], overflow)``: pairs padded with N; overflow is True if some particle had
       more than K2 neighbours inside `radius` (the table is then incomplete and the step must
       be rerun with a larger capacity).
     """
-    n, k = idx.shape
+    r, k = idx.shape
+    n = position.shape[0]
     j = jnp.minimum(idx, n - 1)
-    d = position[:, None, :] - position[j]
+    d = position[start: start + r, None, :] - position[j]
     d2 = jnp.sum(d * d, axis=-1)
-    keep = (idx < n) & (d2 < radius * radius) & include[:, None] & include[j]
+    keep = (idx < n) & (d2 < radius * radius) & include[start: start + r, None] & include[j]
+    if neighbour is not None:
+        keep = keep & neighbour[j]
     slot = jnp.cumsum(keep, axis=1) - 1
     count = jnp.sum(keep, axis=1)
     slot = jnp.where(keep & (slot < capacity), slot, capacity)
-    rows = jnp.broadcast_to(jnp.arange(n)[:, None], (n, k))
-    out = jnp.full((n, capacity + 1), n, dtype=idx.dtype)
+    rows = jnp.broadcast_to(jnp.arange(r)[:, None], (r, k))
+    out = jnp.full((r, capacity + 1), n, dtype=idx.dtype)
     out = out.at[rows, slot].set(jnp.where(keep, idx, n), mode="drop")
     return out[:, :capacity], jnp.max(count) > capacity
+
+
+@dataclasses.dataclass(frozen=True)
+class SolidPairs:
+    """The pairs between two solid particles, found once: walls and dummies never move.
+
+    With the particles ordered fluid first (`NeighborSpec.fluid_rows`), the step then builds
+    its per-step pair tables only for what moves: the fluid rows with all their neighbours and
+    the solid rows with their fluid neighbours alone, in `blocks` of consecutive rows (the wall
+    line, then the dummies, as `_geometry.build` orders them), each with its own number of
+    slots. The solid-solid pairs enter the PPE (8) through `wall_idx`: the reduced operator
+    Eᵀ L E sums a dummy's row into its wall particle's and maps a dummy column onto its wall
+    particle, so the solid-solid part of L folds into a static graph on the wall particles (a
+    pair within one wall-dummy group cancels). Their weights a_ij use the reference density
+    (solids carry no summation density in the operator) and are evaluated from `r2` each
+    step, so a new h or ρ0 in `Params` stays exact. Built on the host by `solid_pairs`.
+
+    Attributes:
+      i, j: ``[P]`` both directions of every solid-solid pair within the list cutoff.
+      r2: ``[P]`` |x_i − x_j|².
+      slot: ``[P]`` flat index into the folded ``[Nw, Kc]`` table of the pair (Nw·Kc, dropped,
+        for a pair within one wall-dummy group).
+      wall_rows: ``[Nw]`` the wall particles of the folded table's rows.
+      wall_idx: ``[Nw, Kc]`` their folded partners (wall particles; padding N).
+      blocks: (static) ``((first row, rows, fluid slots), ...)`` covering the rows from
+        `NeighborSpec.fluid_rows` to N.
+    """
+
+    i: jax.Array
+    j: jax.Array
+    r2: jax.Array
+    slot: jax.Array
+    wall_rows: jax.Array
+    wall_idx: jax.Array
+    blocks: tuple
+
+    @property
+    def start(self) -> int:
+        return self.blocks[0][0]
+
+    @property
+    def capacities(self) -> tuple:
+        return tuple(c for _, _, c in self.blocks)
+
+    def grown(self) -> "SolidPairs":
+        return dataclasses.replace(self, blocks=tuple(
+            (r0, nr, int(math.ceil(c * GROWTH))) for r0, nr, c in self.blocks))
+
+    def with_capacities(self, capacities) -> "SolidPairs":
+        return dataclasses.replace(self, blocks=tuple(
+            (r0, nr, int(c)) for (r0, nr, _), c in zip(self.blocks, capacities)))
+
+
+jax.tree_util.register_dataclass(
+    SolidPairs, data_fields=["i", "j", "r2", "slot", "wall_rows", "wall_idx"],
+    meta_fields=["blocks"])
+
+
+def solid_pairs(spec: NeighborSpec, state, support: float, dr: float, idx=None,
+                factor: float = 1.3) -> Optional[SolidPairs]:
+    """The static solid-solid pairs of `state` (host; None without `spec.fluid_rows`).
+
+    `support` is 2h. The fluid slots of a block of solid rows: 1.3× the most lattice sites
+    (spacing dr) within 2h on the fluid side of a row's wall normal that no solid takes, or
+    1.3× the most fluid a row has now in the neighbour list `idx`, if more; they grow on
+    overflow like the pair table.
+    """
+    if spec.fluid_rows is None:
+        return None
+    start = int(spec.fluid_rows)
+    x = np.asarray(state.position, np.float64)
+    if start >= len(x):
+        return None  # no solids
+    kind, mirror = np.asarray(state.kind), np.asarray(state.mirror)
+    normal = np.asarray(state.normal, np.float64)
+    n = len(x)
+    solid = kind != 0
+    if np.any(solid[:start]):
+        raise ValueError(f"NeighborSpec.fluid_rows = {start}, but particle "
+                         f"{int(np.argmax(solid[:start]))} before it is a wall or dummy")
+    # all pairs within the list cutoff, from a cell sort of the solids (host, once)
+    rc = float(spec.r_cutoff)
+    si = np.nonzero(solid)[0]
+    xs = x[si]
+    cell = np.floor((xs - xs.min(axis=0)) / rc).astype(np.int64)
+    buckets: dict = {}
+    for pos, c in enumerate(map(tuple, cell)):
+        buckets.setdefault(c, []).append(pos)
+    ii, jj = [], []
+    for (cx, cy), own in buckets.items():
+        own = np.asarray(own)
+        near = np.concatenate([np.asarray(buckets.get((cx + ox, cy + oy), []), int)
+                               for ox in (-1, 0, 1) for oy in (-1, 0, 1)])
+        d2 = np.sum((xs[own][:, None, :] - xs[near][None, :, :]) ** 2, axis=-1)
+        a, b = np.nonzero((d2 < rc * rc) & (own[:, None] != near[None, :]))
+        ii.append(own[a])
+        jj.append(near[b])
+    i = si[np.concatenate(ii)] if ii else np.zeros(0, int)
+    j = si[np.concatenate(jj)] if jj else np.zeros(0, int)
+    o = np.lexsort((j, i))
+    i, j = i[o], j[o]
+    r2 = np.sum((x[i] - x[j]) ** 2, axis=1)
+    # fold onto the wall particles: row mirror(i), column mirror(j); same group cancels
+    wi, wj = mirror[i], mirror[j]
+    other = wi != wj
+    walls = np.unique(wi[other])
+    row = np.searchsorted(walls, wi)
+    uniq, inv = np.unique(row[other].astype(np.int64) * n + wj[other], return_inverse=True)
+    urow = uniq // n
+    first = np.searchsorted(urow, np.arange(len(walls)))
+    col = np.arange(len(uniq)) - first[urow]
+    kc = int(col.max()) + 1 if len(uniq) else 1
+    wall_idx = np.full((max(len(walls), 1), kc), n, np.int32)
+    wall_idx[urow, col] = uniq % n
+    if not len(walls):
+        walls = np.asarray([start if start < n else 0])  # a padding row of zero weight
+    slot = np.full(len(i), len(walls) * kc, np.int64)
+    slot[other] = urow[inv] * kc + col[inv]
+    # fluid slots per block of consecutive rows of one kind
+    k = int(math.ceil(support / dr))
+    g = np.arange(-k, k + 1) * dr
+    sites = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    sites = sites[(np.sum(sites**2, 1) > 0) & (np.sum(sites**2, 1) < support**2)]
+    front = sites @ normal[start:].T <= 1e-9 * dr  # [sites, rows]: on the fluid side
+    near = r2 < support * support
+    d = x[j] - x[i]
+    mine = near & (np.sum(d * normal[i], 1) <= 1e-9 * dr)
+    free = np.maximum(np.sum(front, 0) - np.bincount(i[mine] - start, minlength=n - start), 0)
+    if idx is not None:
+        idx = np.asarray(idx)[start:]
+        jn = np.minimum(idx, n - 1)
+        d2 = np.sum((x[start:, None, :] - x[jn]) ** 2, axis=-1)
+        have = np.sum((idx < n) & (kind[jn] == 0) & (d2 < support * support), axis=1)
+        free = np.maximum(free, have)
+    edges = np.flatnonzero(np.diff(kind[start:])) + 1
+    blocks = []
+    for lo, hi in zip(np.r_[0, edges], np.r_[edges, n - start]):
+        cap = int(math.ceil(factor * int(free[lo:hi].max()))) + 2
+        blocks.append((start + int(lo), int(hi - lo), cap))
+    dt = jnp.asarray(state.position).dtype
+    return SolidPairs(jnp.asarray(i, jnp.int32), jnp.asarray(j, jnp.int32),
+                      jnp.asarray(r2, dt), jnp.asarray(slot, jnp.int32),
+                      jnp.asarray(walls, jnp.int32), jnp.asarray(wall_idx, jnp.int32),
+                      tuple(blocks))

@@ -1,9 +1,10 @@
 """SPH operators of Farmani et al. (2019), eqs. (5)-(9), on a dense pair table ``pairs[R, K]``.
 
 Every operator is a gather over the table followed by a row sum; padded slots (index N) are
-masked to zero. The table may cover only the first R ≤ N particles (the fluid rows, for the
-terms that only fluid needs: see `_neighbors.NeighborSpec.fluid_rows`); per-particle inputs
-are always ``[N]`` and results are ``[R]``. All particles have the same mass m = ρ0 dr², so
+masked to zero. The table may cover only R ≤ N consecutive particles from row `start` (the
+fluid rows, for the terms that only fluid needs, or the solid rows with their fluid neighbours:
+see `_neighbors.NeighborSpec.fluid_rows` and `_neighbors.SolidPairs`); per-particle inputs are
+always ``[N]`` and results are ``[R]``. All particles have the same mass m = ρ0 dr², so
 every pair coefficient that the paper writes symmetrically is symmetric to the last bit
 (|r_ij| = |r_ji| exactly in floating point), which makes the PPE operator exactly symmetric.
 """
@@ -28,12 +29,13 @@ class Pairs:
     """Geometry of the pair table at one set of positions.
 
     Attributes:
-      idx: ``[R, K]`` neighbour indices (padding = N) of the first R particles.
+      idx: ``[R, K]`` neighbour indices (padding = N) of the R particles from row `start`.
       mask: ``[R, K]`` 1.0 on real pairs, 0.0 on padding.
       rij: ``[R, K, 2]`` r_i − r_j.
       r2: ``[R, K]`` |r_ij|².
       w: ``[R, K]`` W(|r_ij|, h).
       f: ``[R, K]`` F = W'/r, so ∇_i W_ij = rij · F.
+      start: (static) the particle of the first row.
     """
 
     idx: jax.Array
@@ -42,29 +44,35 @@ class Pairs:
     r2: jax.Array
     w: jax.Array
     f: jax.Array
+    start: int = 0
 
     @property
     def rows(self) -> int:
         return self.idx.shape[0]
 
+    def own(self, x):
+        """The rows' own entries of a per-particle array ``x[N, ...]``: ``x[start:start + R]``."""
+        return x[self.start: self.start + self.rows]
+
     def head(self, rows: int) -> "Pairs":
-        """The table of the first `rows` particles (a static slice)."""
+        """The table of the first `rows` rows (a static slice)."""
         return jax.tree_util.tree_map(lambda a: a[:rows], self)
 
 
 jax.tree_util.register_dataclass(Pairs, data_fields=["idx", "mask", "rij", "r2", "w", "f"],
-                                 meta_fields=[])
+                                 meta_fields=["start"])
 
 
-def pairs(idx, position, h) -> Pairs:
+def pairs(idx, position, h, start: int = 0) -> Pairs:
+    """Pair geometry of the table `idx` whose rows are the particles from row `start`."""
     n = position.shape[0]
     mask = (idx < n).astype(position.dtype)
-    rij = position[: idx.shape[0], None, :] - gather(position, idx)
+    rij = position[start: start + idx.shape[0], None, :] - gather(position, idx)
     r2 = jnp.sum(rij * rij, axis=-1) * mask
     r = K.safe_norm(r2)
     w = K.w(r, h) * mask
     f = K.f(r, h) * mask
-    return Pairs(idx, mask, rij, r2, w, f)
+    return Pairs(idx, mask, rij, r2, w, f, start)
 
 
 def summation_density(p: Pairs, m, h):
@@ -75,7 +83,7 @@ def summation_density(p: Pairs, m, h):
 def pressure_gradient(p: Pairs, m, pressure, rho):
     """(1/ρ_i)∇P_i = Σ_j m (P_j/ρ_j² + P_i/ρ_i²) ∇_i W_ij (eq. 6). Returns ``[R, 2]``."""
     a = pressure / rho**2
-    coef = m * (gather(a, p.idx) + a[: p.rows, None]) * p.f
+    coef = m * (gather(a, p.idx) + p.own(a)[:, None]) * p.f
     return jnp.sum(coef[..., None] * p.rij, axis=1)
 
 
@@ -89,14 +97,14 @@ def divergence(p: Pairs, m, velocity, rho, form: str = "difference"):
     """
     uj = gather(velocity, p.idx)
     if form == "difference":
-        du = uj - velocity[: p.rows, None, :]
-        return m / rho[: p.rows] * jnp.sum(jnp.sum(du * p.rij, axis=-1) * p.f, axis=1)
+        du = uj - p.own(velocity)[:, None, :]
+        return m / p.own(rho) * jnp.sum(jnp.sum(du * p.rij, axis=-1) * p.f, axis=1)
     if form == "paper":
         rho_j = jnp.where(p.mask > 0, gather(rho, p.idx), 1.0)
-        r = p.rows
-        s = velocity[:r, None, :] / rho[:r, None, None] ** 2 + uj / rho_j[..., None] ** 2
+        rho_i = p.own(rho)
+        s = p.own(velocity)[:, None, :] / rho_i[:, None, None] ** 2 + uj / rho_j[..., None] ** 2
         s = s * p.mask[..., None]
-        return m * rho[:r] * jnp.sum(jnp.sum(s * p.rij, axis=-1) * p.f, axis=1)
+        return m * rho_i * jnp.sum(jnp.sum(s * p.rij, axis=-1) * p.f, axis=1)
     raise ValueError(f"divergence form must be 'difference' or 'paper', got {form!r}")
 
 
@@ -105,10 +113,10 @@ def normal_divergence(p: Pairs, m, velocity, rho, normal):
     (1/ρ_i) Σ_j m ((u_j − u_i)·n_i)(n_i·∇_i W_ij). For wall rows (n_i the wall normal) it
     keeps what compresses or opens the fluid against the wall and drops tangential sliding
     past the discrete wall particles."""
-    du = gather(velocity, p.idx) - velocity[: p.rows, None, :]
-    n = normal[: p.rows, None, :]
+    du = gather(velocity, p.idx) - p.own(velocity)[:, None, :]
+    n = p.own(normal)[:, None, :]
     dn = jnp.sum(du * n, axis=-1) * jnp.sum(n * p.rij, axis=-1)
-    return m / rho[: p.rows] * jnp.sum(dn * p.f, axis=1)
+    return m / p.own(rho) * jnp.sum(dn * p.f, axis=1)
 
 
 def laplacian_weights(p: Pairs, m, rho, eta):
@@ -116,9 +124,14 @@ def laplacian_weights(p: Pairs, m, rho, eta):
 
     a_ij = −8 m / (ρ_i + ρ_j)² · r_ij·∇_i W_ij / (|r_ij|² + η²); r_ij·∇_i W_ij = |r_ij|² F ≤ 0.
     """
-    rho_sum = rho[: p.rows, None] + gather(rho, p.idx)
+    rho_sum = p.own(rho)[:, None] + gather(rho, p.idx)
     rho_sum = jnp.where(p.mask > 0, rho_sum, 1.0)
-    return -8.0 * m * p.r2 * p.f / (rho_sum**2 * (p.r2 + eta**2))
+    return laplacian_weight(p.r2, p.f, rho_sum, m, eta)
+
+
+def laplacian_weight(r2, f, rho_sum, m, eta):
+    """a_ij of eq. (8) from |r_ij|², F_ij and ρ_i + ρ_j (any shape; see `laplacian_weights`)."""
+    return -8.0 * m * r2 * f / (rho_sum**2 * (r2 + eta**2))
 
 
 def viscous_acceleration(p: Pairs, m, velocity, rho, mu, eta):
@@ -128,7 +141,7 @@ def viscous_acceleration(p: Pairs, m, velocity, rho, mu, eta):
     Wall and dummy velocities are zero, which imposes no slip.
     """
     a = laplacian_weights(p, m, rho, eta)
-    du = velocity[: p.rows, None, :] - gather(velocity, p.idx)
+    du = p.own(velocity)[:, None, :] - gather(velocity, p.idx)
     return -mu * jnp.sum(a[..., None] * du, axis=1)
 
 

@@ -36,13 +36,24 @@ from jax import lax
 from ._operators import gather
 
 
+def _row_laplacian(a, idx, y, own):
+    """Σ_j a_ij (y_i − y_j) on the rows of a pair table (`own` = y_i)."""
+    return jnp.sum(a, axis=1) * own - jnp.sum(a * gather(y, idx), axis=1)
+
+
 @dataclasses.dataclass(frozen=True)
 class PPESystem:
     """The PPE operator in matrix-free form.
 
+    Either one pair table over all rows, or (with `SolidPairs`, the default for scenes ordered
+    fluid first) in parts: the fluid rows with all their neighbours (`idx`, `a`), blocks of
+    solid rows with their fluid neighbours (`solid_idx`, `solid_a`, from the rows
+    `solid_start`), and the static solid-solid part already folded onto the wall particles
+    (`wall_rows`, `wall_idx`, `wall_a`). Both give the same operator.
+
     Attributes:
-      idx: ``[N, K]`` pair table (padding = N).
-      a: ``[N, K]`` weights a_ij ≥ 0 (zero on padding and inactive particles).
+      idx: ``[N, K]`` pair table (padding = N), or that of the fluid rows with the solid parts.
+      a: weights a_ij ≥ 0 on `idx` (zero on padding and inactive particles).
       s: ``[N]`` free-surface weight (0 for dummies, inactive and free-surface particles).
       mirror: ``[N]`` the copy map E: a dummy's wall particle, every other particle itself.
     """
@@ -53,6 +64,12 @@ class PPESystem:
     mirror: jax.Array
     agg: Optional[jax.Array] = None  # [N] aggregate of each particle (two-level preconditioner)
     n_agg: int = 0
+    solid_idx: tuple = ()  # ([rows, Ks], ...) fluid neighbours of blocks of solid rows
+    solid_a: tuple = ()
+    wall_rows: Optional[jax.Array] = None  # [Nw] folded static solid-solid part, Eᵀ L_ss E
+    wall_idx: Optional[jax.Array] = None  # [Nw, Kc]
+    wall_a: Optional[jax.Array] = None
+    solid_start: tuple = ()  # first row of each solid block
 
     def expand(self, q):
         """E q: dummies take the value of their wall particle."""
@@ -62,17 +79,33 @@ class PPESystem:
         """Eᵀ r: each dummy's entry is added to its wall particle's (and zeroed)."""
         return jax.ops.segment_sum(r, self.mirror, num_segments=r.shape[0])
 
+    def blocks(self):
+        """``(rows, idx, a)`` of each pair table of L: rows are the particles of its rows."""
+        out = [(jnp.arange(self.idx.shape[0]), self.idx, self.a)]
+        for r0, idx, a in zip(self.solid_start, self.solid_idx, self.solid_a):
+            out.append((jnp.arange(r0, r0 + idx.shape[0]), idx, a))
+        return out
+
     def matvec(self, x):
         y = self.expand(self.s * x)
-        ly = jnp.sum(self.a, axis=1) * y - jnp.sum(self.a * gather(y, self.idx), axis=1)
-        return self.s * self.reduce(ly) + (1.0 - self.s**2) * x
+        ly = jnp.concatenate([_row_laplacian(a, idx, y, y[rows])
+                              for rows, idx, a in self.blocks()])
+        r = self.reduce(ly)
+        if self.wall_rows is not None:
+            r = r.at[self.wall_rows].add(
+                _row_laplacian(self.wall_a, self.wall_idx, y, y[self.wall_rows]))
+        return self.s * r + (1.0 - self.s**2) * x
 
     def diagonal(self):
         """diag(A); the pairs inside one wall-dummy group cancel in Eᵀ L E."""
-        other = gather(self.mirror, self.idx) != self.mirror[:, None]
-        d = self.reduce(jnp.sum(jnp.where(other, self.a, 0.0), axis=1))
+        own = []
+        for rows, idx, a in self.blocks():
+            other = gather(self.mirror, idx) != self.mirror[rows][:, None]
+            own.append(jnp.sum(jnp.where(other, a, 0.0), axis=1))
+        d = self.reduce(jnp.concatenate(own))
+        if self.wall_rows is not None:  # folded: every entry links two wall groups
+            d = d.at[self.wall_rows].add(jnp.sum(self.wall_a, axis=1))
         return self.s**2 * d + (1.0 - self.s**2)
-
 
     def coarse_matrix(self):
         """Galerkin coarse operator A_c = R A Rᵀ (dense, ``[n_agg, n_agg]``) of the aggregation
@@ -82,14 +115,19 @@ class PPESystem:
         n = self.n_agg
         v = (self.s**2)[self.mirror]
         ia = self.agg[self.mirror]
-        vj, ja = gather(v, self.idx), gather(ia, self.idx)
-        rows = jnp.broadcast_to(ia[:, None], ja.shape)
-        flat = jnp.concatenate([(rows * n + rows).ravel(), (rows * n + ja).ravel()])
-        vals = jnp.concatenate([(self.a * v[:, None] ** 2).ravel(),
-                                (-self.a * v[:, None] * vj).ravel()])
+        tables = list(self.blocks())
+        if self.wall_rows is not None:
+            tables.append((self.wall_rows, self.wall_idx, self.wall_a))
+        flat, vals = [], []
+        for rows, idx, a in tables:
+            vi, ii = v[rows], ia[rows]
+            vj, ja = gather(v, idx), gather(ia, idx)
+            rr = jnp.broadcast_to(ii[:, None], ja.shape)
+            flat += [(rr * n + rr).ravel(), (rr * n + ja).ravel()]
+            vals += [(a * vi[:, None] ** 2).ravel(), (-a * vi[:, None] * vj).ravel()]
         own = (1.0 - self.s**2) * self.s**2
-        flat = jnp.concatenate([flat, self.agg * n + self.agg])
-        vals = jnp.concatenate([vals, own])
+        flat = jnp.concatenate(flat + [self.agg * n + self.agg])
+        vals = jnp.concatenate(vals + [own])
         ac = jax.ops.segment_sum(vals, flat, num_segments=n * n).reshape(n, n)
         d = jnp.diagonal(ac)
         empty = d <= 1e-12 * jnp.max(d)
@@ -97,8 +135,9 @@ class PPESystem:
             empty.astype(ac.dtype))
 
 
-jax.tree_util.register_dataclass(PPESystem, data_fields=["idx", "a", "s", "mirror", "agg"],
-                                 meta_fields=["n_agg"])
+jax.tree_util.register_dataclass(
+    PPESystem, data_fields=["idx", "a", "s", "mirror", "agg", "solid_idx", "solid_a", "wall_rows",
+                            "wall_idx", "wall_a"], meta_fields=["n_agg", "solid_start"])
 
 
 def coarse_layout(n_particles: int, coarse_size: int, dr: float) -> tuple:

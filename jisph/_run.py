@@ -374,9 +374,11 @@ def _restore(frame, sim, samples, snaps, frames, times):
     if state.n != sim.state.n:
         raise ValueError(f"{frame.path}: {state.n} particles, the case builds {sim.state.n}")
     sim.state = state
-    n_nb, n_cell, n_pair = meta["capacities"]
+    n_nb, n_cell, n_pair, *n_solid = meta["capacities"]  # older frames: three entries
     sim.rebuild_neighbors(n_nb, n_cell)
     sim.pair_capacity = int(n_pair)
+    if sim.solids is not None and n_solid and n_solid[0] is not None:
+        sim.solids = sim.solids.with_capacities(n_solid[0])
     sim.reallocations = list(meta["reallocations"])
     sim.cg_failures = int(meta["cg_failures"])
     sim.wall_time = float(meta["sim_wall_time"])

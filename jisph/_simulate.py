@@ -132,6 +132,11 @@ class Simulation:
                                 K.SUPPORT * h)
             pair_capacity = int(math.ceil(n_max * pair_capacity_factor)) + 2
         self.pair_capacity = min(int(pair_capacity), self.nbrs.idx.shape[1])
+        # walls and dummies never move: their mutual pairs are found once
+        self.solids = None
+        if config.static_solid_pairs:
+            self.solids = nb.solid_pairs(spec, state, K.SUPPORT * float(params.h_over_dr)
+                                         * config.dr, config.dr, idx=self.nbrs.idx)
         self.trace_count = 0
         self.reallocations: list = []
         self.cg_failures = 0
@@ -142,12 +147,14 @@ class Simulation:
 
     # -- compilation --------------------------------------------------------------------------
     def _key(self):
-        return (self.nbrs.idx.shape[1], self.nbrs.cell_list_capacity, self.pair_capacity)
+        return (self.nbrs.idx.shape[1], self.nbrs.cell_list_capacity, self.pair_capacity,
+                None if self.solids is None else self.solids.capacities)
 
     def _chunk(self) -> Callable:
         key = self._key()
         if key not in self._compiled:
-            step = make_step(self.config, self.spec, self.pair_capacity, solve=self.solve)
+            step = make_step(self.config, self.spec, self.pair_capacity, solve=self.solve,
+                             solids=self.solids)
 
             def counted(*args):
                 self.trace_count += 1  # runs at trace time only
@@ -165,8 +172,10 @@ class Simulation:
         # the list held at the chunk start is still valid when only the pair table overflowed
         if code & (Code.NEIGHBOR_OVERFLOW | Code.CELL_OVERFLOW):
             self.nbrs = nb.grown(self.spec, self.nbrs, state.position, code)
-        if code & Code.PAIR_OVERFLOW:
+        if code & Code.PAIR_OVERFLOW:  # the fluid rows' table or the solid rows' one
             self.pair_capacity = int(math.ceil(self.pair_capacity * nb.GROWTH))
+            if self.solids is not None:
+                self.solids = self.solids.grown()
             if self.pair_capacity > self.nbrs.idx.shape[1]:
                 self.nbrs = nb.allocate(self.spec, state.position,
                                         min_capacity=self.pair_capacity,
@@ -191,7 +200,8 @@ class Simulation:
 
     @property
     def capacities(self) -> tuple:
-        """(neighbour slots, cell capacity, pair slots): the compiled chunk's table sizes."""
+        """(neighbour slots, cell capacity, pair slots, solid rows' fluid slots): the compiled
+        chunk's table sizes."""
         return self._key()
 
     # -- time loop ----------------------------------------------------------------------------

@@ -15,7 +15,9 @@
 traces the viscous stage, one without an open end never traces the outflow stage). `Params`
 (calibratable physics) is an argument of the step, so a new β or μ never recompiles. Walls and
 dummies never move, so the terms only fluid needs (viscosity, the pressure gradient, the wall
-guard, shifting) run on the fluid rows of the pair tables alone (`NeighborSpec.fluid_rows`).
+guard, shifting) run on the fluid rows of the pair tables alone (`NeighborSpec.fluid_rows`),
+and the pairs between two solids are found once (`_neighbors.SolidPairs`): each step prunes
+only the fluid rows and the solid rows' fluid neighbours.
 """
 
 from __future__ import annotations
@@ -149,6 +151,11 @@ class SceneConfig:
         particles; 320 -> 37 and 571 -> 227 ms at 27.9k.
       coarse_size: the largest number of aggregates of "two_level"; the aggregate side is
         chosen from it and the particle count.
+      static_solid_pairs: find the pairs between two solid particles once (walls and dummies
+        never move; `_neighbors.SolidPairs`) instead of pruning and evaluating them with the
+        rest of the pair table every step. Needs particles ordered fluid first
+        (`NeighborSpec.fluid_rows`) and the Brookshaw operator; otherwise ignored. Same
+        operator, same trajectory (to rounding: the PPE sums its terms in another order).
       wall_source: the divergence source of the wall rows of the PPE (with the divergence-free
         or mixed source; the density-invariant term is zero on solid rows either way). "full"
         (default) is ∇·u* at the wall particle from every velocity difference, as on fluid
@@ -193,6 +200,7 @@ class SceneConfig:
     wall_source: str = "full"
     preconditioner: str = "auto"
     coarse_size: int = 512
+    static_solid_pairs: bool = True
 
     def __post_init__(self):
         def need(name, value, allowed):
@@ -276,16 +284,21 @@ def surface_weight(rho_star, rho_ref, params: Params, rule: str):
     return t * t * (3.0 - 2.0 * t)
 
 
-def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, solve=None):
+def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, solve=None,
+              solids: Optional[nb.SolidPairs] = None):
     """Return ``step(carry, params, t_target) -> (carry, StepInfo)``.
 
     ``carry = (state, nbrs, code)``; `code` is the running `Code` bit mask. `solve` is the
     injected pressure solver ``solve(system, b, x0) -> (x, SolveInfo)`` (default: PCG).
+    `solids` (`_neighbors.solid_pairs` of the scene): the static solid-solid pairs; with them
+    (and the Brookshaw operator) the per-step tables skip those pairs. Without: one table over
+    all rows. Both give the same step.
     """
     if solve is None:
         solve = make_cg_solve(config.cg_rtol, config.cg_maxiter)
     dr = config.dr
     step_limit = config.max_step_displacement * dr
+    split = solids is not None and config.laplacian == "brookshaw"
 
     def full(a_rows, n):
         """Pad fluid-row results with zeros for the solid rows (which never move)."""
@@ -329,24 +342,42 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             code = code | jnp.where(moved > step_limit**2, int(Code.STEP_TOO_LARGE), 0)
 
         with jax.named_scope("density_star"):
-            idx, over = nb.prune(nbrs.idx, x_star, state.active, K.SUPPORT * h, pair_capacity)
+            if split:  # fluid rows: all neighbours; solid rows: fluid ones; solid pairs: static
+                idx, over = nb.prune(nbrs.idx[:nf], x_star, state.active, K.SUPPORT * h,
+                                     pair_capacity)
+                tables = [ops.pairs(idx, x_star, h)]
+                for r0, nr, cap in solids.blocks:
+                    sidx, over_s = nb.prune(nbrs.idx[r0:r0 + nr], x_star, state.active,
+                                            K.SUPPORT * h, cap, start=r0,
+                                            neighbour=state.kind == Kind.FLUID)
+                    over = over | over_s
+                    tables.append(ops.pairs(sidx, x_star, h, start=r0))
+                w_ss = jax.ops.segment_sum(K.w(K.safe_norm(solids.r2), h), solids.i - nf,
+                                           num_segments=n - nf)
+                rho_star = jnp.concatenate([ops.summation_density(t, m, h) for t in tables])
+                rho_star = rho_star.at[nf:].add(m * w_ss)
+            else:
+                idx, over = nb.prune(nbrs.idx, x_star, state.active, K.SUPPORT * h,
+                                     pair_capacity)
+                tables = (ops.pairs(idx, x_star, h),)
+                rho_star = ops.summation_density(tables[0], m, h)  # (16)
             code = code | jnp.where(over, int(Code.PAIR_OVERFLOW), 0)
-            pr = ops.pairs(idx, x_star, h)
-            rho_star = ops.summation_density(pr, m, h)  # (16)
 
         with jax.named_scope("surface"):
             unknown = (state.kind != Kind.DUMMY) & state.active
             rho_lat = K.lattice_density(params.h_over_dr, params.rho0)
             s = surface_weight(rho_star, rho_lat, params, config.free_surface)
             # a wall particle with no fluid neighbour has an empty PPE row: always P = 0
-            wet = jnp.any(ops.gather(fluid, idx), axis=1).astype(s.dtype)
+            wet = jnp.concatenate([jnp.any(ops.gather(fluid, t.idx), axis=1)
+                                   for t in tables]).astype(s.dtype)
             s = jnp.where(solid, wet if config.wall_unknowns == "wetted" else wet * s, s)
             s = jnp.where(unknown, s, 0.0)  # (11)
 
         with jax.named_scope("ppe"):
             rho_op = jnp.where(solid, state.rho_ref, rho_star)
-            system, b, x0, scale = assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s,
-                                                fluid, params, dt, m, eta, x_star)
+            system, b, x0, scale = assemble_ppe(config, tables, state, u_star, rho_star, rho_op,
+                                                s, fluid, params, dt, m, eta, x_star,
+                                                solids if split else None)
             q, info = solve(system, b, x0)
             pressure = system.expand(s * q) * scale  # dummies copy their wall particle
             if config.clamp_negative_pressure:
@@ -354,7 +385,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             code = code | jnp.where(info.converged, 0, int(Code.CG_NOT_CONVERGED))
 
         with jax.named_scope("correct"):
-            pf = pr.head(nf)  # the fluid rows
+            pf = tables[0].head(nf)  # the fluid rows
             grad_p = full(ops.pressure_gradient(pf, m, pressure, rho_op), n)  # (6)
             u_new = jnp.where(fluid[:, None], u_star - grad_p * dt, 0.0)  # (18), (20)
             if config.wall_guard:
@@ -500,20 +531,26 @@ def coarse_aggregates(config, state, position):
     return agg, n_agg, used
 
 
-def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, dt, m, eta,
-                 x_star):
+def assemble_ppe(config, tables, state, u_star, rho_star, rho_op, s, fluid, params, dt, m, eta,
+                 x_star, solids=None):
     """The PPE (17)-(19) at the predicted positions `x_star`: ``(system, b, x0, scale)``.
 
-    Solve ``system.matvec(q) = b`` (from ``x0``); the pressure is
-    ``system.expand(s * q) * scale``.
+    `tables`: the 2h pair table of all rows, or (with `solids`) those of the fluid rows and
+    of the solid rows with their fluid neighbours. Solve ``system.matvec(q) = b`` (from
+    ``x0``); the pressure is ``system.expand(s * q) * scale``.
     """
     solid = state.kind != Kind.FLUID
     rhs = jnp.zeros_like(rho_star)
+
+    def rows(fn, *args):  # fn on every table, stacked over the rows
+        return jnp.concatenate([fn(t, *args) for t in tables])
+
     if config.source in ("mixed", "divergence_free", "compression"):
-        div = ops.divergence(pr, m, u_star, rho_op, config.divergence_form)
+        # solid-solid pairs add nothing here: both velocities are zero
+        div = rows(ops.divergence, m, u_star, rho_op, config.divergence_form)
         if config.wall_source == "normal":
-            div = jnp.where(solid, ops.normal_divergence(pr, m, u_star, rho_op, state.normal),
-                            div)
+            div = jnp.where(solid, rows(ops.normal_divergence, m, u_star, rho_op,
+                                        state.normal), div)
         rhs = rhs + div / dt
     if config.source in ("mixed", "density_invariant", "compression"):
         alpha = 1.0 if config.source == "density_invariant" else params.source_relaxation
@@ -522,12 +559,24 @@ def assemble_ppe(config, pr, state, u_star, rho_star, rho_op, s, fluid, params, 
             drho = jnp.minimum(drho, 0.0)  # compressed particles only
         rhs = rhs + alpha * jnp.where(solid, 0.0, drho)  # solids: their support is partial
     if config.laplacian == "brookshaw":
-        a = ops.laplacian_weights(pr, m, rho_op, eta)  # (8)
-        system = PPESystem(pr.idx, a, s, state.mirror)
+        a = [ops.laplacian_weights(t, m, rho_op, eta) for t in tables]  # (8)
+        system = PPESystem(tables[0].idx, a[0], s, state.mirror)
+        if solids is not None:
+            nw, kc = solids.wall_idx.shape
+            h = params.h_over_dr * config.dr
+            a_ss = ops.laplacian_weight(
+                solids.r2, K.f(K.safe_norm(solids.r2), h),
+                state.rho_ref[solids.i] + state.rho_ref[solids.j], m, eta)
+            wall_a = jax.ops.segment_sum(a_ss, solids.slot, num_segments=nw * kc + 1)
+            system = dataclasses.replace(
+                system, solid_idx=tuple(t.idx for t in tables[1:]), solid_a=tuple(a[1:]),
+                solid_start=tuple(t.start for t in tables[1:]), wall_rows=solids.wall_rows,
+                wall_idx=solids.wall_idx, wall_a=wall_a[:-1].reshape(nw, kc))
         if uses_two_level(config, s.shape[0]):
             agg, n_agg, _ = coarse_aggregates(config, state, x_star)
             system = dataclasses.replace(system, agg=agg, n_agg=n_agg)
         return system, -s * system.reduce(rhs), state.pressure, jnp.ones_like(rho_op)
+    (pr,) = tables
     gm = m * pr.f[..., None] * pr.rij
     stab = None
     if config.projection_stabilisation > 0:

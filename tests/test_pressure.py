@@ -12,8 +12,9 @@ import jisph
 from jisph import _pressure
 
 
-def _capture(laplacian, dr=0.005, **config):
-    """Run a small dam break a few steps, then capture the PPE of the next step."""
+def _capture(laplacian, dr=0.005, static_solids=False, **config):
+    """Run a small dam break a few steps, then capture the PPE of the next step (with the
+    solid-solid pairs in the per-step table, or found once: `_neighbors.SolidPairs`)."""
     scene = jisph.column_collapse(a=0.05, dr=dr, tank_length=0.2, laplacian=laplacian, **config)
     sim = scene.simulation(chunk_steps=16)
     sim.advance(0.02)  # motion, a free surface and wetted walls
@@ -23,14 +24,41 @@ def _capture(laplacian, dr=0.005, **config):
         seen.update(system=system, b=b, x0=x0)
         return jisph.dense_solve(system, b)
 
-    step = jisph.make_step(scene.config, scene.spec, sim.pair_capacity, solve=recording)
+    step = jisph.make_step(scene.config, scene.spec, sim.pair_capacity, solve=recording,
+                           solids=sim.solids if static_solids else None)
     step((sim.state, sim.nbrs, jnp.asarray(0, jnp.int32)), sim.params, jnp.asarray(1.0))
     return scene, sim, seen
 
 
-@pytest.fixture(scope="module", params=["projection", "brookshaw"])
+@pytest.fixture(scope="module", params=["projection", "brookshaw", "brookshaw-static-solids"])
 def captured(request):
-    return _capture(request.param)
+    return _capture(request.param.split("-")[0], static_solids="static" in request.param)
+
+
+def test_static_solid_pairs_give_the_same_operator():
+    """The PPE with the solid-solid pairs found once and folded onto the wall particles
+    (`SolidPairs`) is the operator of the one-table form: same dense matrix, right-hand
+    side, diagonal and coarse matrix; and the per-step tables are smaller."""
+    runs = [_capture("brookshaw", static_solids=f, preconditioner="two_level")
+            for f in (False, True)]
+    (_, sim, full), (_, _, split) = runs
+    a, b = full["system"], split["system"]
+    assert len(b.solid_idx) == 2 and a.solid_idx == ()  # wall line, dummies
+    da, db = (np.asarray(_pressure.dense_matrix(x)) for x in (a, b))
+    scale = np.abs(da).max()
+    assert (np.abs(da) > 1e-9 * scale).sum() > 3000  # a real operator (482 rows)
+    np.testing.assert_allclose(db, da, rtol=0, atol=1e-13 * scale)
+    np.testing.assert_allclose(np.asarray(split["b"]), np.asarray(full["b"]), rtol=0,
+                               atol=1e-12 * np.abs(np.asarray(full["b"])).max())
+    np.testing.assert_allclose(np.asarray(b.diagonal()), np.asarray(a.diagonal()), rtol=1e-13)
+    ca, cb = np.asarray(a.coarse_matrix()), np.asarray(b.coarse_matrix())
+    np.testing.assert_allclose(cb, ca, rtol=0, atol=1e-13 * np.abs(ca).max())
+    # the per-step slots: fluid rows x K + solid rows x (fluid slots) < all rows x K
+    assert b.idx.size + sum(t.size for t in b.solid_idx) < 0.7 * a.idx.size
+    solids = sim.solids
+    kind = np.asarray(sim.state.kind)
+    assert np.all(kind[np.asarray(solids.i)] != 0) and np.all(kind[np.asarray(solids.j)] != 0)
+    assert np.all(kind[np.asarray(solids.wall_rows)] == int(jisph.Kind.WALL))
 
 
 def test_operator_symmetric(captured):

@@ -1,6 +1,7 @@
 """The step and the time loop: still water, mass, no retrace on new Params, dtypes, failures."""
 
 import math
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -213,7 +214,8 @@ def test_fluid_rows_skip_solids_and_change_nothing(shifting):
     (measured 4e-17 m after 120 steps)."""
     import dataclasses
 
-    scene = jisph.column_collapse(a=0.05, dr=0.005, shifting=shifting)
+    # (the static solid pairs need fluid rows: off in both, to compare the fluid rows alone)
+    scene = jisph.column_collapse(a=0.05, dr=0.005, shifting=shifting, static_solid_pairs=False)
     n_fluid = int(np.sum(np.asarray(scene.state.kind) == int(jisph.Kind.FLUID)))
     assert scene.spec.fluid_rows == n_fluid < len(scene.state.kind)
     runs = []
@@ -240,3 +242,37 @@ def test_fluid_rows_refuse_fluid_after_the_solids():
     bad = dataclasses.replace(scene.spec, fluid_rows=scene.spec.fluid_rows - 1)
     with pytest.raises(ValueError, match="fluid_rows = 199.*particle 199 is active fluid"):
         jisph.Simulation(scene.config, bad, scene.state, scene.params)
+
+
+def test_static_solid_pairs_give_the_same_trajectory_and_recover_from_overflow():
+    """The solid-solid pairs found once (`_neighbors.SolidPairs`, the default) against the
+    one-table step: the same steps and, to rounding (the PPE sums its terms in another order),
+    the same positions and pressures; with too few fluid slots on the solid rows the chunk
+    overflows, grows them, reruns, and still gives the same trajectory."""
+    import dataclasses
+
+    scene = jisph.column_collapse(a=0.05, dr=0.005)
+    assert scene.config.static_solid_pairs
+    off = dataclasses.replace(scene, config=dataclasses.replace(scene.config,
+                                                                static_solid_pairs=False))
+    runs = []
+    for sc, squeeze in ((off, False), (scene, False), (scene, True)):
+        sim = sc.simulation(chunk_steps=32)
+        if squeeze:
+            sim.solids = sim.solids.with_capacities([1] * len(sim.solids.blocks))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            state = sim.advance(0.06)
+        grew = [w for w in caught if issubclass(w.category, jisph.CapacityWarning)]
+        runs.append((sim.steps, np.asarray(state.position), np.asarray(state.pressure),
+                     sim.solids, grew))
+    (n0, x0, p0, s0, _), (n1, x1, p1, s1, g1), (n2, x2, p2, s2, g2) = runs
+    assert s0 is None and s1 is not None and not g1
+    assert len(s1.blocks) == 2  # the wall line and the dummies, each with its own slots
+    assert g2 and "PAIR_OVERFLOW" in str(g2[0].message)
+    assert min(s2.capacities) > 1
+    assert n0 == n1 == n2 > 50
+    for x, p in ((x1, p1), (x2, p2)):
+        assert np.abs(x - x0).max() < 1e-13
+        assert np.abs(p - p0).max() < 1e-9 * np.abs(p0).max()
+    assert np.abs(x0 - np.asarray(scene.state.position)).max() > 0.005  # it did collapse
