@@ -1,12 +1,12 @@
 """Pair census (issue 5, scene specialisation): which share of the 2h pair table links two
 solid particles (walls and dummies, which never move), per case at its initial state.
 
-That share bounds what a "static wall pairs" specialisation could save in the stages that
-loop over pairs (density, viscosity, pruning, PPE assembly, mat-vec). It is only a bound. The
-PPE still needs the pairs between a wetted wall particle and its solid neighbours; their
-weights a_ij are static (solid rows use the reference density, not a summation density), so
-they could be computed once, but the pair table is dense ([N, K] for every row), and dropping
-solid-solid pairs saves work only if solid rows get their own, narrower tables (not done).
+That share bounds what the static solid pairs (`_neighbors.SolidPairs`, on by default) can
+save in the stages that loop over pairs (density, pruning, PPE assembly, mat-vec). It is only
+a bound: the PPE still needs the solid-solid pairs of wetted walls, folded once onto the wall
+particles (a static graph of a few partners per wall particle), and the solid rows keep
+per-step tables of their fluid neighbours, whose width is set by the most-exposed row of each
+block (wall line, dummies). The measured saving is in `benchmarks/specialisation.py`.
 
     python -m benchmarks.pair_census
 

@@ -16,11 +16,13 @@ variant, alternating between the two, median seconds per step:
 - solid rows: walls and dummies never move, so the terms only fluid needs (the viscous pairs
   of eq. 9 on the wide jax-md table, the pressure gradient (6), the wall guard) run on the
   fluid rows alone (`NeighborSpec.fluid_rows`, set by every scene builder) against all rows
-  (`fluid_rows=None`), for the hump (38 % solid) and Martin & Moyce (a/dr = 10, 75 % solid).
+  (`fluid_rows=None`), for the hump (38 % solid) and Martin & Moyce (a/dr = 10, 75 % solid),
+  both without the static solid pairs (which need the fluid rows);
+- static solid pairs: the pairs between two solids found once and folded onto the wall
+  particles of the PPE (`_neighbors.SolidPairs`, `SceneConfig.static_solid_pairs`), so each
+  step prunes and evaluates only the fluid rows and the solid rows' fluid neighbours, against
+  every pair every step; for the hump, Martin & Moyce and SPHERIC Test 5 (20 % solid).
 
-Not implemented, so not measured: the PPE's solid-solid pairs kept from step to step (the
-density, the PPE assembly and the mat-vec still run on every row: a wall row of A = Eᵀ L E
-sums its dummies' rows, so those rows are needed, and their pairs are rebuilt each step).
 Writes benchmarks/results/specialisation.json.
 """
 
@@ -105,10 +107,17 @@ def main():
     parked = dataclasses.replace(base, state=st.replace(
         position=jnp.asarray(x, st.position.dtype), active=jnp.asarray(active)))
     pairs["inactive particles (75 % of the fluid parked)"] = (base, parked)
-    for label, sc in (("hump", base),
-                      ("Martin & Moyce", jisph.load_case("martin_moyce_1952").build())):
+    mm = jisph.load_case("martin_moyce_1952").build()
+    for label, sc in (("hump", base), ("Martin & Moyce", mm)):
+        sc = dataclasses.replace(sc, config=dataclasses.replace(sc.config,
+                                                                static_solid_pairs=False))
         every = dataclasses.replace(sc, spec=dataclasses.replace(sc.spec, fluid_rows=None))
         pairs[f"solid rows skip the fluid-only terms ({label})"] = (every, sc)
+    for label, sc in (("hump", base), ("Martin & Moyce", mm),
+                      ("SPHERIC Test 5", jisph.load_case("spheric_test5").build())):
+        every = dataclasses.replace(sc, config=dataclasses.replace(sc.config,
+                                                                   static_solid_pairs=False))
+        pairs[f"solid-solid pairs found once ({label})"] = (every, sc)
     for name, (with_, without) in pairs.items():
         a, b = paired(with_, without)
         res[name] = dict(with_term=a, without_term=b,

@@ -166,9 +166,13 @@ def run_one(name, code, scheme, threads, key, extra, T_end, reuse, timeout, quie
     tf = T_end / pg.t_scale(a)
     tag = f"{name}-{key}-T{T_end:g}" + (f"-{threads}t" if threads else "")
     out = RUNS / f"{tag}.json"
+    failed_out = RUNS / f"{tag}.failed.json"  # a failed or timed-out run, kept for --reuse
     if reuse and out.exists():
         print(f"[reuse] {tag}", flush=True)
         return json.loads(out.read_text())
+    if reuse and failed_out.exists():
+        print(f"[reuse] {tag} (failed: {failed_out.name})", flush=True)
+        return json.loads(failed_out.read_text())
     RUNS.mkdir(parents=True, exist_ok=True)
     if code == "jisph":
         cmd = [sys.executable, str(HERE / "jisph_dam_break.py"), "--dx", repr(dx),
@@ -206,8 +210,13 @@ def run_one(name, code, scheme, threads, key, extra, T_end, reuse, timeout, quie
         foreign = max(0.0, ((c1[0] - c0[0]) / hz - own) / ((c1[1] - c0[1]) / hz))
     if rc != 0 or not out.exists():
         print(f"  FAILED ({rc}):\n{tail}", flush=True)
-        return dict(name=name, code=code, scheme=scheme, threads=threads, spacing=key, dx=dx,
-                    failed=True, returncode=rc, log_tail=tail, process_s=process_s)
+        r = dict(name=name, code=code, scheme=scheme, threads=threads, spacing=key, dx=dx,
+                 failed=True, returncode=rc, log_tail=tail, process_s=process_s,
+                 timeout_s=timeout, T_end=T_end, command=" ".join(cmd),
+                 date=datetime.datetime.now().strftime("%Y-%m-%d %H:%M"))
+        failed_out.write_text(json.dumps(r, indent=1))
+        return r
+    failed_out.unlink(missing_ok=True)
     r = json.loads(out.read_text())
     r.update(name=name, spacing=key, T_end=T_end, process_s=process_s, loadavg_before=la0,
              loadavg_after=loadavg(), command=" ".join(cmd), cpu_s=own,
