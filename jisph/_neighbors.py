@@ -202,7 +202,8 @@ class SolidPairs:
     slots. The solid-solid pairs enter the PPE (8) through `wall_idx`: the reduced operator
     Eᵀ L E sums a dummy's row into its wall particle's and maps a dummy column onto its wall
     particle, so the solid-solid part of L folds into a static graph on the wall particles (a
-    pair within one wall-dummy group cancels). Their weights a_ij use the reference density
+    pair within one wall-dummy group cancels), whose few partners per wall particle become
+    extra, static columns of the wall line's block. Their weights a_ij use the reference density
     (solids carry no summation density in the operator) and are evaluated from `r2` each
     step, so a new h or ρ0 in `Params` stays exact. Built on the host by `solid_pairs`.
 
@@ -211,19 +212,20 @@ class SolidPairs:
       r2: ``[P]`` |x_i − x_j|².
       slot: ``[P]`` flat index into the folded ``[Nw, Kc]`` table of the pair (Nw·Kc, dropped,
         for a pair within one wall-dummy group).
-      wall_rows: ``[Nw]`` the wall particles of the folded table's rows.
-      wall_idx: ``[Nw, Kc]`` their folded partners (wall particles; padding N).
+      wall_idx: ``[Nw, Kc]`` folded partners (wall particles; padding N) of the rows of block
+        `wall_block`, which holds every wall particle.
       blocks: (static) ``((first row, rows, fluid slots), ...)`` covering the rows from
         `NeighborSpec.fluid_rows` to N.
+      wall_block: (static) the block of the wall line.
     """
 
     i: jax.Array
     j: jax.Array
     r2: jax.Array
     slot: jax.Array
-    wall_rows: jax.Array
     wall_idx: jax.Array
     blocks: tuple
+    wall_block: int
 
     @property
     def start(self) -> int:
@@ -243,8 +245,8 @@ class SolidPairs:
 
 
 jax.tree_util.register_dataclass(
-    SolidPairs, data_fields=["i", "j", "r2", "slot", "wall_rows", "wall_idx"],
-    meta_fields=["blocks"])
+    SolidPairs, data_fields=["i", "j", "r2", "slot", "wall_idx"],
+    meta_fields=["blocks", "wall_block"])
 
 
 def solid_pairs(spec: NeighborSpec, state, support: float, dr: float, idx=None,
@@ -291,22 +293,6 @@ def solid_pairs(spec: NeighborSpec, state, support: float, dr: float, idx=None,
     o = np.lexsort((j, i))
     i, j = i[o], j[o]
     r2 = np.sum((x[i] - x[j]) ** 2, axis=1)
-    # fold onto the wall particles: row mirror(i), column mirror(j); same group cancels
-    wi, wj = mirror[i], mirror[j]
-    other = wi != wj
-    walls = np.unique(wi[other])
-    row = np.searchsorted(walls, wi)
-    uniq, inv = np.unique(row[other].astype(np.int64) * n + wj[other], return_inverse=True)
-    urow = uniq // n
-    first = np.searchsorted(urow, np.arange(len(walls)))
-    col = np.arange(len(uniq)) - first[urow]
-    kc = int(col.max()) + 1 if len(uniq) else 1
-    wall_idx = np.full((max(len(walls), 1), kc), n, np.int32)
-    wall_idx[urow, col] = uniq % n
-    if not len(walls):
-        walls = np.asarray([start if start < n else 0])  # a padding row of zero weight
-    slot = np.full(len(i), len(walls) * kc, np.int64)
-    slot[other] = urow[inv] * kc + col[inv]
     # fluid slots per block of consecutive rows of one kind
     k = int(math.ceil(support / dr))
     g = np.arange(-k, k + 1) * dr
@@ -328,8 +314,28 @@ def solid_pairs(spec: NeighborSpec, state, support: float, dr: float, idx=None,
     for lo, hi in zip(np.r_[0, edges], np.r_[edges, n - start]):
         cap = int(math.ceil(factor * int(free[lo:hi].max()))) + 2
         blocks.append((start + int(lo), int(hi - lo), cap))
+    # fold onto the wall particles: row mirror(i), column mirror(j); same group cancels
+    walls = np.flatnonzero(kind == 1)
+    wall_block = [b for b, (r0, nr, _) in enumerate(blocks)
+                  if len(walls) and r0 <= walls[0] and walls[-1] < r0 + nr]
+    if len(walls) and not wall_block:
+        raise ValueError("solid_pairs: the wall particles are not one block of rows (order "
+                         "them fluid, walls, dummies, as _geometry.build does)")
+    wall_block = wall_block[0] if wall_block else 0
+    r0, nr = blocks[wall_block][:2]
+    wi, wj = mirror[i], mirror[j]
+    other = wi != wj
+    uniq, inv = np.unique((wi[other] - r0).astype(np.int64) * n + wj[other],
+                          return_inverse=True)
+    urow = uniq // n
+    first = np.searchsorted(urow, np.arange(nr))
+    col = np.arange(len(uniq)) - first[urow]
+    kc = int(col.max()) + 1 if len(uniq) else 1
+    wall_idx = np.full((nr, kc), n, np.int32)
+    wall_idx[urow, col] = uniq % n
+    slot = np.full(len(i), nr * kc, np.int64)
+    slot[other] = urow[inv] * kc + col[inv]
     dt = jnp.asarray(state.position).dtype
     return SolidPairs(jnp.asarray(i, jnp.int32), jnp.asarray(j, jnp.int32),
                       jnp.asarray(r2, dt), jnp.asarray(slot, jnp.int32),
-                      jnp.asarray(walls, jnp.int32), jnp.asarray(wall_idx, jnp.int32),
-                      tuple(blocks))
+                      jnp.asarray(wall_idx, jnp.int32), tuple(blocks), wall_block)

@@ -46,10 +46,10 @@ class PPESystem:
     """The PPE operator in matrix-free form.
 
     Either one pair table over all rows, or (with `SolidPairs`, the default for scenes ordered
-    fluid first) in parts: the fluid rows with all their neighbours (`idx`, `a`), blocks of
-    solid rows with their fluid neighbours (`solid_idx`, `solid_a`, from the rows
-    `solid_start`), and the static solid-solid part already folded onto the wall particles
-    (`wall_rows`, `wall_idx`, `wall_a`). Both give the same operator.
+    fluid first) in blocks of rows: the fluid rows with all their neighbours (`idx`, `a`), and
+    blocks of solid rows with their fluid neighbours (`solid_idx`, `solid_a`, from the rows
+    `solid_start`), the wall line's block with the static solid-solid part already folded
+    onto the wall particles as extra columns. Both give the same operator.
 
     Attributes:
       idx: ``[N, K]`` pair table (padding = N), or that of the fluid rows with the solid parts.
@@ -66,9 +66,6 @@ class PPESystem:
     n_agg: int = 0
     solid_idx: tuple = ()  # ([rows, Ks], ...) fluid neighbours of blocks of solid rows
     solid_a: tuple = ()
-    wall_rows: Optional[jax.Array] = None  # [Nw] folded static solid-solid part, Eᵀ L_ss E
-    wall_idx: Optional[jax.Array] = None  # [Nw, Kc]
-    wall_a: Optional[jax.Array] = None
     solid_start: tuple = ()  # first row of each solid block
 
     def expand(self, q):
@@ -80,21 +77,17 @@ class PPESystem:
         return jax.ops.segment_sum(r, self.mirror, num_segments=r.shape[0])
 
     def blocks(self):
-        """``(rows, idx, a)`` of each pair table of L: rows are the particles of its rows."""
-        out = [(jnp.arange(self.idx.shape[0]), self.idx, self.a)]
+        """``(rows, idx, a)`` of each pair table of L: `rows` (a slice) are its particles."""
+        out = [(slice(0, self.idx.shape[0]), self.idx, self.a)]
         for r0, idx, a in zip(self.solid_start, self.solid_idx, self.solid_a):
-            out.append((jnp.arange(r0, r0 + idx.shape[0]), idx, a))
+            out.append((slice(r0, r0 + idx.shape[0]), idx, a))
         return out
 
     def matvec(self, x):
         y = self.expand(self.s * x)
         ly = jnp.concatenate([_row_laplacian(a, idx, y, y[rows])
                               for rows, idx, a in self.blocks()])
-        r = self.reduce(ly)
-        if self.wall_rows is not None:
-            r = r.at[self.wall_rows].add(
-                _row_laplacian(self.wall_a, self.wall_idx, y, y[self.wall_rows]))
-        return self.s * r + (1.0 - self.s**2) * x
+        return self.s * self.reduce(ly) + (1.0 - self.s**2) * x
 
     def diagonal(self):
         """diag(A); the pairs inside one wall-dummy group cancel in Eᵀ L E."""
@@ -103,8 +96,6 @@ class PPESystem:
             other = gather(self.mirror, idx) != self.mirror[rows][:, None]
             own.append(jnp.sum(jnp.where(other, a, 0.0), axis=1))
         d = self.reduce(jnp.concatenate(own))
-        if self.wall_rows is not None:  # folded: every entry links two wall groups
-            d = d.at[self.wall_rows].add(jnp.sum(self.wall_a, axis=1))
         return self.s**2 * d + (1.0 - self.s**2)
 
     def coarse_matrix(self):
@@ -115,11 +106,8 @@ class PPESystem:
         n = self.n_agg
         v = (self.s**2)[self.mirror]
         ia = self.agg[self.mirror]
-        tables = list(self.blocks())
-        if self.wall_rows is not None:
-            tables.append((self.wall_rows, self.wall_idx, self.wall_a))
         flat, vals = [], []
-        for rows, idx, a in tables:
+        for rows, idx, a in self.blocks():
             vi, ii = v[rows], ia[rows]
             vj, ja = gather(v, idx), gather(ia, idx)
             rr = jnp.broadcast_to(ii[:, None], ja.shape)
@@ -136,8 +124,8 @@ class PPESystem:
 
 
 jax.tree_util.register_dataclass(
-    PPESystem, data_fields=["idx", "a", "s", "mirror", "agg", "solid_idx", "solid_a", "wall_rows",
-                            "wall_idx", "wall_a"], meta_fields=["n_agg", "solid_start"])
+    PPESystem, data_fields=["idx", "a", "s", "mirror", "agg", "solid_idx", "solid_a"],
+    meta_fields=["n_agg", "solid_start"])
 
 
 def coarse_layout(n_particles: int, coarse_size: int, dr: float) -> tuple:

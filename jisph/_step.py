@@ -562,16 +562,21 @@ def assemble_ppe(config, tables, state, u_star, rho_star, rho_op, s, fluid, para
         a = [ops.laplacian_weights(t, m, rho_op, eta) for t in tables]  # (8)
         system = PPESystem(tables[0].idx, a[0], s, state.mirror)
         if solids is not None:
+            # the static solid-solid part, folded onto the wall particles: extra columns of
+            # the wall line's block (weights from Params each step, pairs found once)
             nw, kc = solids.wall_idx.shape
             h = params.h_over_dr * config.dr
             a_ss = ops.laplacian_weight(
                 solids.r2, K.f(K.safe_norm(solids.r2), h),
                 state.rho_ref[solids.i] + state.rho_ref[solids.j], m, eta)
             wall_a = jax.ops.segment_sum(a_ss, solids.slot, num_segments=nw * kc + 1)
+            idx_s, a_s = [t.idx for t in tables[1:]], a[1:]
+            b = solids.wall_block
+            idx_s[b] = jnp.concatenate([idx_s[b], solids.wall_idx], axis=1)
+            a_s[b] = jnp.concatenate([a_s[b], wall_a[:-1].reshape(nw, kc)], axis=1)
             system = dataclasses.replace(
-                system, solid_idx=tuple(t.idx for t in tables[1:]), solid_a=tuple(a[1:]),
-                solid_start=tuple(t.start for t in tables[1:]), wall_rows=solids.wall_rows,
-                wall_idx=solids.wall_idx, wall_a=wall_a[:-1].reshape(nw, kc))
+                system, solid_idx=tuple(idx_s), solid_a=tuple(a_s),
+                solid_start=tuple(t.start for t in tables[1:]))
         if uses_two_level(config, s.shape[0]):
             agg, n_agg, _ = coarse_aggregates(config, state, x_star)
             system = dataclasses.replace(system, agg=agg, n_agg=n_agg)

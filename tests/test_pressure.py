@@ -54,11 +54,14 @@ def test_static_solid_pairs_give_the_same_operator():
     ca, cb = np.asarray(a.coarse_matrix()), np.asarray(b.coarse_matrix())
     np.testing.assert_allclose(cb, ca, rtol=0, atol=1e-13 * np.abs(ca).max())
     # the per-step slots: fluid rows x K + solid rows x (fluid slots) < all rows x K
-    assert b.idx.size + sum(t.size for t in b.solid_idx) < 0.7 * a.idx.size
+    assert b.idx.size + sum(t.size for t in b.solid_idx) < 0.75 * a.idx.size
     solids = sim.solids
     kind = np.asarray(sim.state.kind)
     assert np.all(kind[np.asarray(solids.i)] != 0) and np.all(kind[np.asarray(solids.j)] != 0)
-    assert np.all(kind[np.asarray(solids.wall_rows)] == int(jisph.Kind.WALL))
+    r0, nr, _ = solids.blocks[solids.wall_block]
+    assert np.all(kind[r0:r0 + nr] == int(jisph.Kind.WALL))
+    partner = np.asarray(solids.wall_idx)
+    assert np.all(kind[partner[partner < len(kind)]] == int(jisph.Kind.WALL))
 
 
 def test_operator_symmetric(captured):
