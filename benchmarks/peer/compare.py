@@ -7,7 +7,10 @@ and off) on the same geometry and spacing, in one run on one machine, sequential
 
 Writes benchmarks/results/peer.json and peer.png (peer_quick.* with --quick). Each run is a
 subprocess (PySPH in its own venv, jisph in this one); per-run JSON files are kept in
-benchmarks/peer/runs/ (git-ignored) and `--reuse` takes them instead of rerunning.
+benchmarks/peer/runs/ (git-ignored) and `--reuse` takes them instead of rerunning; a failed or
+timed-out run is kept there too (`*.failed.json`). `--merge` runs nothing and writes peer.json
+from the per-run results that are there (a run in parts: e.g. iisph alone with a shorter
+`--timeout`, then the rest).
 
 Measured per run: particles, dx, the dt actually used (min/mean/max), steps, wall time, wall
 time per simulated second, and the front-position error of eq. (22) against Martin & Moyce
@@ -493,6 +496,10 @@ def main(argv=None):
     ap.add_argument("--quiet-wait", type=float, default=300.0, help="... for at most this (s)")
     ap.add_argument("--reuse", action="store_true",
                     help="take per-run results already in benchmarks/peer/runs/")
+    ap.add_argument("--merge", action="store_true",
+                    help="run nothing: write peer.json from the per-run results already in "
+                         "benchmarks/peer/runs/ (those of the plan that are there; the others "
+                         "are listed as missing)")
     ap.add_argument("--only", nargs="*", default=None,
                     help="run only these names (jisph, pysph-sisph, ...)")
     ap.add_argument("--spacings", nargs="*", default=None, choices=list(pg.SPACINGS),
@@ -515,9 +522,17 @@ def main(argv=None):
     rows = []
     T_fine = args.T_end_fine if args.T_end_fine is not None else T_end
     meta["T_end_fine"] = T_fine
+    missing = []
     for name, code, scheme, th, key, extra in plan(args.quick, args.full):
         if args.only and name not in args.only:
             continue
+        if args.merge:
+            tag_T = T_fine if key == "fine" else T_end
+            tag = f"{name}-{key}-T{tag_T:g}" + (f"-{th}t" if th else "")
+            if not any((RUNS / f"{tag}{ext}").exists() for ext in (".json", ".failed.json")):
+                missing.append(tag)
+                continue
+            args.reuse = True
         if args.spacings and key not in args.spacings:
             if not args.reuse:
                 continue
@@ -535,6 +550,9 @@ def main(argv=None):
                   f", dt mean {s['dt_mean']:.2e}, steps {s['steps']}, load "
                   f"{s['loadavg_before'][0]:.1f}->{s['loadavg_after'][0]:.1f}", flush=True)
     meta["total_s"] = time.perf_counter() - t0
+    if missing:
+        meta["missing_runs"] = missing
+        print("not run (no per-run result):", ", ".join(missing), flush=True)
     meta["loadavg_end"] = loadavg()
     result = dict(meta=meta, geometry_notes=GEOMETRY_NOTES, ratios=ratios(rows), runs=rows)
     RESULTS.mkdir(parents=True, exist_ok=True)
