@@ -355,7 +355,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
                 w_ss = jax.ops.segment_sum(K.w(K.safe_norm(solids.r2), h), solids.i - nf,
                                            num_segments=n - nf)
                 rho_star = jnp.concatenate([ops.summation_density(t, m, h) for t in tables])
-                rho_star = rho_star.at[nf:].add(m * w_ss)
+                rho_star = rho_star.at[nf:].add(m * w_ss)  # (16)
             else:
                 idx, over = nb.prune(nbrs.idx, x_star, state.active, K.SUPPORT * h,
                                      pair_capacity)
