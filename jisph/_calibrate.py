@@ -346,7 +346,7 @@ class Rollout:
                                  self.nbrs.idx.shape[1])
         nb.check_fluid_rows(self.spec, state)
         self.solids = None  # walls and dummies never move: their mutual pairs found once
-        if config.static_solid_pairs:
+        if config.uses_static_solid_pairs:
             self.solids = nb.solid_pairs(self.spec, state, K.SUPPORT * h, config.dr,
                                          idx=self.nbrs.idx, factor=capacity_factor)
         self.state = state

@@ -446,7 +446,7 @@ class Ensemble:
     def _solid_pairs(self, states, first):
         """The static solid-solid pairs shared by every member (`_neighbors.SolidPairs`), or
         None where the members' walls differ or the scene does not order fluid first."""
-        if not self.config.static_solid_pairs:
+        if not self.config.uses_static_solid_pairs:
             return None
         x, kind = np.asarray(states.position), np.asarray(states.kind)
         solid = kind[0] != int(Kind.FLUID)
@@ -454,14 +454,9 @@ class Ensemble:
             return None
         member = jax.tree_util.tree_map(lambda a: a[0], states)
         h = float(np.max(np.asarray(self._params.h_over_dr)[: self.n])) * self.config.dr
-        best = nb.solid_pairs(self.spec, member, K.SUPPORT * h, self.config.dr,
-                              idx=first[0].idx)
-        for i in range(1, self.n):  # fluid slots: the most any member needs now
-            sp = nb.solid_pairs(self.spec, member, K.SUPPORT * h, self.config.dr,
-                                idx=first[i].idx)
-            best = best.with_capacities([max(a, b) for a, b in zip(best.capacities,
-                                                                     sp.capacities)])
-        return best
+        # fluid slots: the most any member needs now
+        return nb.solid_pairs(self.spec, member, K.SUPPORT * h, self.config.dr,
+                              idx=[first[i].idx for i in range(self.n)])
 
     # -- compilation --------------------------------------------------------------------------
     def _key(self):

@@ -228,10 +228,6 @@ class SolidPairs:
     wall_block: int
 
     @property
-    def start(self) -> int:
-        return self.blocks[0][0]
-
-    @property
     def capacities(self) -> tuple:
         return tuple(c for _, _, c in self.blocks)
 
@@ -255,8 +251,9 @@ def solid_pairs(spec: NeighborSpec, state, support: float, dr: float, idx=None,
 
     `support` is 2h. The fluid slots of a block of solid rows: 1.3× the most lattice sites
     (spacing dr) within 2h on the fluid side of a row's wall normal that no solid takes, or
-    1.3× the most fluid a row has now in the neighbour list `idx`, if more; they grow on
-    overflow like the pair table.
+    1.3× the most fluid a row has now in the neighbour list `idx` (one ``[N, K]`` table, or a
+    sequence of them: the members of an ensemble, which share the walls), if more; they grow
+    on overflow like the pair table.
     """
     if spec.fluid_rows is None:
         return None
@@ -299,15 +296,16 @@ def solid_pairs(spec: NeighborSpec, state, support: float, dr: float, idx=None,
     sites = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
     sites = sites[(np.sum(sites**2, 1) > 0) & (np.sum(sites**2, 1) < support**2)]
     front = sites @ normal[start:].T <= 1e-9 * dr  # [sites, rows]: on the fluid side
-    near = r2 < support * support
+    within = r2 < support * support
     d = x[j] - x[i]
-    mine = near & (np.sum(d * normal[i], 1) <= 1e-9 * dr)
+    mine = within & (np.sum(d * normal[i], 1) <= 1e-9 * dr)
     free = np.maximum(np.sum(front, 0) - np.bincount(i[mine] - start, minlength=n - start), 0)
-    if idx is not None:
-        idx = np.asarray(idx)[start:]
-        jn = np.minimum(idx, n - 1)
+    tables = [] if idx is None else [idx] if hasattr(idx, "shape") else list(idx)
+    for table in tables:  # the fluid each solid row has now
+        table = np.asarray(table)[start:]
+        jn = np.minimum(table, n - 1)
         d2 = np.sum((x[start:, None, :] - x[jn]) ** 2, axis=-1)
-        have = np.sum((idx < n) & (kind[jn] == 0) & (d2 < support * support), axis=1)
+        have = np.sum((table < n) & (kind[jn] == 0) & (d2 < support * support), axis=1)
         free = np.maximum(free, have)
     edges = np.flatnonzero(np.diff(kind[start:])) + 1
     blocks = []

@@ -134,7 +134,7 @@ class Simulation:
         self.pair_capacity = min(int(pair_capacity), self.nbrs.idx.shape[1])
         # walls and dummies never move: their mutual pairs are found once
         self.solids = None
-        if config.static_solid_pairs:
+        if config.uses_static_solid_pairs:
             self.solids = nb.solid_pairs(spec, state, K.SUPPORT * float(params.h_over_dr)
                                          * config.dr, config.dr, idx=self.nbrs.idx)
         self.trace_count = 0

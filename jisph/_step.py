@@ -247,6 +247,12 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.cg_maxiter must be >= 1, got {self.cg_maxiter!r}")
 
     @property
+    def uses_static_solid_pairs(self) -> bool:
+        """`static_solid_pairs` where it applies: the Brookshaw operator (the projection
+        operator keeps one table over all rows)."""
+        return self.static_solid_pairs and self.laplacian == "brookshaw"
+
+    @property
     def jdtype(self):
         return jnp.float64 if self.dtype == "float64" else jnp.float32
 
@@ -298,7 +304,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         solve = make_cg_solve(config.cg_rtol, config.cg_maxiter)
     dr = config.dr
     step_limit = config.max_step_displacement * dr
-    split = solids is not None and config.laplacian == "brookshaw"
+    split = solids is not None and config.uses_static_solid_pairs
 
     def full(a_rows, n):
         """Pad fluid-row results with zeros for the solid rows (which never move)."""
