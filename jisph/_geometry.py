@@ -281,3 +281,72 @@ def _thin(p, radius, chunk=2048):
 def tank(length, wall_height, dr):
     """Polyline of an open-top rectangular tank [0, length] × [0, wall_height]."""
     return np.array([[0.0, wall_height], [0.0, 0.0], [length, 0.0], [length, wall_height]])
+
+
+def _kernel_f(r, h):
+    """F = W'(r)/r of the cubic spline (`_kernels.f`) in numpy."""
+    q = r / h
+    s = 10.0 / (7.0 * np.pi * h * h) / (h * h)
+    qo = np.maximum(q, 1.0)
+    return s * np.where(q < 1.0, -3.0 + 2.25 * q, -0.75 * np.clip(2.0 - qo, 0.0, None) ** 2 / qo)
+
+
+def kernel_imbalance(points, others, dr, h):
+    """g_i = h Σ_j dr² ∇_i W_ij over `points` and `others` (j ≠ i): zero where particle i sees
+    a complete, evenly spaced support; it is what the SPH gradient (6) of a uniform pressure
+    leaves at i, in units of that pressure's ρ0-scaled gradient. Returns ``[M, 2]``."""
+    from scipy.spatial import cKDTree
+
+    allp = np.concatenate([points, others])
+    tree = cKDTree(allp)
+    pairs = tree.query_ball_point(points, 2.0 * h, return_sorted=False)
+    i = np.repeat(np.arange(len(points)), [len(p) for p in pairs])
+    j = np.concatenate([np.asarray(p, dtype=np.int64) for p in pairs]) if len(i) else i
+    keep = i != j
+    i, j = i[keep], j[keep]
+    rij = points[i] - allp[j]
+    r = np.linalg.norm(rij, axis=1)
+    g = np.zeros_like(points)
+    np.add.at(g, i, (dr * dr * h * _kernel_f(r, h))[:, None] * rij)
+    return g
+
+
+def pack(fluid, solid, ghosts, polylines, dr, h_over_dr=1.2, tol=1e-3, max_iterations=300,
+         step=0.2, clearance=0.5):
+    """Relax fluid particles that sit unevenly next to the walls (a lattice cut by a sloped or
+    curved boundary leaves gaps of up to dr) towards a distribution whose kernel supports are
+    complete: g_i = h Σ_j dr² ∇_i W_ij → 0 (`kernel_imbalance`), the particle-packing
+    ("pre-processing relaxation") of body-fitted SPH. Walls, dummies and `ghosts` (the fluid
+    lattice continued beyond the water, which holds the free surface where it is) stay fixed;
+    each iteration moves a particle by −step·dr·g_i, at most 0.1 dr, and keeps it at least
+    clearance·dr on the fluid side of every wall. A lattice against walls along its rows and
+    columns already has g = 0 and is returned unchanged. What is left after the iterations
+    sits at particles held at that clearance (measured over the Ozmen-Cagatay hump, dr =
+    0.02: max |g| 0.47 → 0.014 in 300 iterations, 90 % of particles below 0.005).
+
+    Returns ``(points, info)``: info has the iterations and the largest |g| before and after.
+    """
+    fluid = np.array(fluid, dtype=np.float64)
+    fixed = np.concatenate([np.asarray(solid, np.float64).reshape(-1, 2),
+                            np.asarray(ghosts, np.float64).reshape(-1, 2)])
+    h = h_over_dr * dr
+    g = kernel_imbalance(fluid, fixed, dr, h)
+    start = float(np.max(np.linalg.norm(g, axis=1))) if len(fluid) else 0.0
+    k = 0
+    while k < max_iterations and len(fluid):
+        size = np.linalg.norm(g, axis=1)
+        if size.max() <= tol:
+            break
+        move = -step * dr * g
+        mag = np.linalg.norm(move, axis=1)
+        move *= np.minimum(1.0, 0.1 * dr / np.maximum(mag, 1e-300))[:, None]
+        trial = fluid + move
+        for poly in polylines:
+            dist, side = segment_distance(trial, poly)
+            bad = (side <= 0) | (dist < clearance * dr * (1 - 1e-9))
+            trial[bad] = fluid[bad]
+        fluid = trial
+        g = kernel_imbalance(fluid, fixed, dr, h)
+        k += 1
+    end = float(np.max(np.linalg.norm(g, axis=1))) if len(fluid) else 0.0
+    return fluid, dict(iterations=k, imbalance_start=start, imbalance_end=end)

@@ -224,6 +224,23 @@ def _guard_polyline(case, bed):
             float(g["x_end"]) if g["closed_end"] else None)
 
 
+def _packed(fluid, blocks, bed, dr, h_over_dr):
+    """`geo.pack` of a channel's fluid: the ghosts that hold the free surface are each block's
+    lattice continued 3 rows above its level and 3 columns beyond its ends, clear of the walls
+    and of the water."""
+    from scipy.spatial import cKDTree
+
+    ghosts = []
+    for f in blocks:
+        gh, _ = geo.fill_block(f["x0"] - 3 * dr, f["x1"] + 3 * dr, f["level"] + 3 * dr, dr)
+        ghosts.append(geo.clear_of_walls(gh, [bed], dr))
+    ghosts = np.concatenate(ghosts)
+    near, _ = cKDTree(fluid).query(ghosts)
+    ghosts = ghosts[near > 0.75 * dr]
+    solid = geo.build([bed], fluid[:0], dr).position  # the walls and dummies of the scene
+    return geo.pack(fluid, solid, ghosts, [bed], dr, h_over_dr=h_over_dr)
+
+
 def channel_scene(case) -> Scene:
     """The `Scene` of a declarative case (see `cases/defaults.toml`)."""
     from ._cases import CaseError
@@ -259,7 +276,10 @@ def channel_scene(case) -> Scene:
         if len(kept) == 0:
             raise CaseError(f"{where} lies entirely inside the bed: no fluid particle fits")
         pts.append(kept)
-    geom = geo.build([bed], np.concatenate(pts), dr)
+    fluid, packing = np.concatenate(pts), None
+    if g["pack"]:
+        fluid, packing = _packed(fluid, g["fluid"], bed, dr, float(case["physics"]["h_over_dr"]))
+    geom = geo.build([bed], fluid, dr)
     solver = dict(case["solver"])
     if solver.pop("bed_guard", False):
         solver["bed_guard"] = _guard_polyline(case, bed)
@@ -280,5 +300,5 @@ def channel_scene(case) -> Scene:
         config = SceneConfig(dr=dr, open_end_x=g["x_end"],
                              park=park_lattice(geom, params, probe), **solver)
     spec = neighbor_spec(geom, params, config, headroom=depth)
-    info = dict(case=case.name, geometry=g, bed=bed)
+    info = dict(case=case.name, geometry=g, bed=bed, packing=packing)
     return Scene(config, spec, geom, params, initial_state(geom, params, config), info=info)

@@ -12,6 +12,21 @@ import pytest
 
 import jisph
 
+# One XLA compilation cache for the whole test session (and the CLI subprocesses it starts,
+# through the environment): tests that build the same scene compile its step once. The
+# directory is fresh per session, so no result of an earlier run can leak in.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ and not os.environ.get("JISPH_TEST_NO_CACHE"):
+    import atexit
+    import shutil
+    import tempfile
+
+    _cache = tempfile.mkdtemp(prefix="jisph-xla-cache-")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", _cache)
+
 TOL = {"float64": 1e-10, "float32": 1e-4}
 
 

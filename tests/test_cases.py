@@ -203,3 +203,57 @@ def test_depth_data_are_measured_above_the_bed():
         keep = (raw["x_m"] == x_gauge) & (raw["h_m"] > 2 * case.dr)
         got = pts["level"][pts["x"] == x_gauge]
         np.testing.assert_allclose(np.sort(got), np.sort(raw["h_m"][keep] + bed), atol=1e-12)
+
+
+HUMP_POOL = pathlib.Path(__file__).parent / "data" / "still_hump.toml"
+
+
+def _first_step_acceleration(scene):
+    """a/g of every fluid particle after one step from rest."""
+    import jax.numpy as jnp
+
+    from jisph._step import make_step
+
+    sim = scene.simulation(chunk_steps=4)
+    st = sim.state
+    step = make_step(sim.config, sim.spec, sim.pair_capacity, solids=sim.solids)
+    (s1, _, code), _ = step((st, sim.nbrs, jnp.zeros((), jnp.int32)), sim.params,
+                            st.time + 1e3)
+    assert int(code) == 0
+    fluid = np.asarray(st.kind) == Kind.FLUID
+    return np.asarray(s1.velocity)[fluid] / float(s1.time - st.time) / 9.81
+
+
+def test_packing_leaves_a_lattice_against_straight_walls_unchanged():
+    case = load_case(HUMP_POOL, dr=0.02, **{"geometry.bed": [], "geometry.pack": True})
+    scene = case.build()
+    plain = load_case(HUMP_POOL, dr=0.02, **{"geometry.bed": []}).build()
+    assert scene.info["packing"]["iterations"] == 0
+    assert scene.info["packing"]["imbalance_start"] < 1e-12
+    np.testing.assert_array_equal(scene.geometry.position, plain.geometry.position)
+
+
+def test_packing_over_a_slope_carries_the_water():
+    """A lattice cut by the hump's slopes leaves gaps of up to dr along them, which the
+    kernel-surface projection treats as pressure-free: from rest the columns over the hump fall
+    (measured at dr = 0.02: mean a_y = -0.156 g, median |a| 0.197 g). Packed (measured:
+    -0.0015 g, median 0.0090 g), the water's mean acceleration is that of the flat bed
+    (-0.0011 g) within 0.005 g. Every particle is kept, clear of the walls."""
+    plain = load_case(HUMP_POOL, dr=0.02).build()
+    case = load_case(HUMP_POOL, dr=0.02, **{"geometry.pack": True})
+    scene = case.build()
+    info = scene.info["packing"]
+    assert info["imbalance_end"] < 0.05 * info["imbalance_start"]
+    g = scene.geometry
+    fluid = g.position[g.kind == Kind.FLUID]
+    assert len(fluid) == plain.geometry.n_fluid
+    dist, side = geo.segment_distance(fluid, scene.info["bed"])
+    assert np.all(side > 0) and dist.min() >= 0.5 * case.dr * (1 - 1e-9)
+    d = np.sqrt(((fluid[:, None] - fluid[None]) ** 2).sum(-1))
+    d[d == 0] = np.inf
+    assert d.min() > 0.7 * case.dr
+    a_plain, a_packed = _first_step_acceleration(plain), _first_step_acceleration(scene)
+    assert a_plain[:, 1].mean() < -0.1  # the lattice start falls
+    assert abs(a_packed[:, 1].mean()) < 0.005
+    assert np.median(np.linalg.norm(a_packed, axis=1)) < 0.1 * np.median(
+        np.linalg.norm(a_plain, axis=1))

@@ -12,22 +12,42 @@ import jisph
 from jisph import _pressure
 
 
+def _record_ppe(config, spec, sim, solids=None):
+    """The PPE (system, b, x0) that the next step of `sim` solves, with `config`; the step is
+    compiled (run op by op it took 36 of a capture's 60 s)."""
+
+    def captured_step(carry, params, t):
+        seen = {}
+
+        def recording(system, b, x0):
+            seen.update(system=system, b=b, x0=x0)
+            return jisph.dense_solve(system, b)
+
+        step = jisph.make_step(config, spec, sim.pair_capacity, solve=recording, solids=solids)
+        step(carry, params, t)
+        return seen
+
+    return jax.jit(captured_step)((sim.state, sim.nbrs, jnp.asarray(0, jnp.int32)), sim.params,
+                                  jnp.asarray(1.0))
+
+
+_CAPTURED = {}
+
+
 def _capture(laplacian, dr=0.005, static_solids=False, **config):
     """Run a small dam break a few steps, then capture the PPE of the next step (with the
-    solid-solid pairs in the per-step table, or found once: `_neighbors.SolidPairs`)."""
-    scene = jisph.column_collapse(a=0.05, dr=dr, tank_length=0.2, laplacian=laplacian, **config)
-    sim = scene.simulation(chunk_steps=16)
-    sim.advance(0.02)  # motion, a free surface and wetted walls
-    seen = {}
-
-    def recording(system, b, x0):
-        seen.update(system=system, b=b, x0=x0)
-        return jisph.dense_solve(system, b)
-
-    step = jisph.make_step(scene.config, scene.spec, sim.pair_capacity, solve=recording,
-                           solids=sim.solids if static_solids else None)
-    step((sim.state, sim.nbrs, jnp.asarray(0, jnp.int32)), sim.params, jnp.asarray(1.0))
-    return scene, sim, seen
+    solid-solid pairs in the per-step table, or found once: `_neighbors.SolidPairs`). Shared
+    between the tests of this module that ask for the same configuration (read only)."""
+    key = (laplacian, dr, static_solids, tuple(sorted(config.items())))
+    if key not in _CAPTURED:
+        scene = jisph.column_collapse(a=0.05, dr=dr, tank_length=0.2, laplacian=laplacian,
+                                      **config)
+        sim = scene.simulation(chunk_steps=16)
+        sim.advance(0.02)  # motion, a free surface and wetted walls
+        seen = _record_ppe(scene.config, scene.spec, sim,
+                           sim.solids if static_solids else None)
+        _CAPTURED[key] = (scene, sim, seen)
+    return _CAPTURED[key]
 
 
 @pytest.fixture(scope="module", params=["projection", "projection-kernel", "brookshaw",
@@ -37,6 +57,8 @@ def captured(request):
     surface carried by the truncated kernel support), which must still be definite."""
     extra = ({"free_surface": "kernel", "projection_stabilisation": 1e-3}
              if "kernel" in request.param else {})
+    if request.param.startswith("brookshaw"):  # the same captures as the two-level tests'
+        extra["preconditioner"] = "two_level"
     return _capture(request.param.split("-")[0], static_solids="static" in request.param,
                     **extra)
 
@@ -246,16 +268,8 @@ def test_compression_source_is_the_density_term_of_compressed_particles_only():
     sim.advance(0.02)
     b = {}
     for source in ("divergence_free", "mixed", "compression"):
-        seen = {}
-
-        def recording(system, rhs, x0):
-            seen.update(b=rhs)
-            return jisph.dense_solve(system, rhs)
-
         config = dataclasses.replace(scene.config, source=source)
-        step = jisph.make_step(config, scene.spec, sim.pair_capacity, solve=recording)
-        step((sim.state, sim.nbrs, jnp.asarray(0, jnp.int32)), sim.params, jnp.asarray(1.0))
-        b[source] = np.asarray(seen["b"])
+        b[source] = np.asarray(_record_ppe(config, scene.spec, sim)["b"])
     fluid = np.asarray(scene.state.kind) == int(jisph.Kind.FLUID)
     d_mixed = (b["mixed"] - b["divergence_free"])[fluid]
     d_comp = (b["compression"] - b["divergence_free"])[fluid]

@@ -43,9 +43,11 @@ def test_martin_moyce_front_within_5_percent_from_the_case_file():
 @pytest.mark.xfail(strict=True, reason="measured (dr = 0.01, 1 s, the still tank's scheme: "
                    "projection, kernel free surface, eps 1e-3): v_max 0.053 m/s over the hump "
                    "and 0.059 m/s over the sill against 1.2 and 1.0 mm/s (with the Brookshaw "
-                   "operator and rule (11): 0.150 and 0.105 m/s); from rest the sloped bed does "
-                   "not carry the water above it (over the slope 58-67 % of hydrostatic, the "
-                   "columns fall at 0.40 g; README, Known limits)")
+                   "operator and rule (11): 0.150 and 0.105 m/s); the lattice cut by the "
+                   "slopes leaves gaps that the kernel surface reads as pressure-free (the "
+                   "columns fall at 0.40 g from rest); packed (geometry.pack) the fall is gone "
+                   "but irregular particles leave ~1 % g unbalanced forces (README, Known "
+                   "limits)")
 @pytest.mark.parametrize("name", ["still_hump", "still_sill"])
 def test_still_water_over_uneven_beds(name):
     r = jisph.simulate(DATA / f"{name}.toml")
