@@ -202,6 +202,7 @@ def test_calibrate_writes_its_fit(calibrated):
     assert (out / "calibration.csv").read_text().count("\n") > s["points"]
 
 
+@pytest.mark.slow  # a joint calibration through the CLI, about 1 min (objective: test_experiments)
 def test_calibrate_several_cases_jointly(calibrated, tmp_path):
     """Two cases calibrated at once go through the batched rollout; with the same case twice
     the pooled loss is the single loss, so the fit must be the single-case fit."""

@@ -47,7 +47,8 @@ def test_result_level_interpolates_and_refuses_outside():
     x = np.array([0.0, 1.0, 2.0])
     levels = np.array([[0.0, 1.0, 2.0], [1.0, 2.0, 3.0]])  # level = x + t
     r = Result(case=None, scene=None, simulation=None, t=t, x=x, levels=levels,
-               stations=np.zeros(0), station_levels=np.zeros((2, 0)), front=np.zeros(2), outflow=np.zeros(2),
+               stations=np.zeros(0), station_levels=np.zeros((2, 0)), front=np.zeros(2),
+               outflow=np.zeros(2),
                lost=np.zeros(2), snapshots={}, error=None, wall_time=0.0)
     xs, ts = np.array([0.25, 1.5, 2.0]), np.array([0.5, 0.1, 1.0])
     assert np.allclose(r.level(xs, ts), xs + ts)

@@ -58,6 +58,7 @@ def test_still_tank_three_seconds(tank_run):
     assert max(sim.history["cg_residual"]) <= scene.config.cg_rtol * 1.0001
 
 
+@pytest.mark.slow  # documents a limit of the flood scheme, not an acceptance (about 30 s)
 def test_detected_free_surface_does_not_keep_still_water_still():
     """The contrast that makes "kernel" the still tank's scheme: the same operator with the
     paper's detection rule (11) (smooth, β = 0.96) lets a small tank move past the bound
