@@ -168,7 +168,7 @@ def test_gradients_match_central_differences(twin):
     assert fd[("mu", 1e-4)] == pytest.approx(fd[("mu", 5e-5)], rel=1e-6)
 
 
-@pytest.mark.parametrize("checkpoint", ["step", "sqrt"])
+@pytest.mark.parametrize("checkpoint", [pytest.param("step", marks=pytest.mark.slow), "sqrt"])
 def test_checkpoint_policies_give_the_same_gradient(twin, checkpoint):
     ref_loss, ref, _, _ = _evaluate(twin, "none")
     obj = twin["objective"](checkpoint)

@@ -67,6 +67,7 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, message):
     assert not out.exists()
 
 
+@pytest.mark.slow  # a vmapped sweep through the CLI, about 35 s (ensembles: test_ensemble)
 def test_sweep_runs_members_in_one_compile(tmp_path):
     out = tmp_path / "sw"
     r = jisph("sweep", "martin_moyce_1952", "--vary", "beta=0.90:0.98:3", "--t-end", "0.03",

@@ -139,6 +139,7 @@ def series():
     return {"scenes": sc, "data": data, "start": start, "objective": objective}
 
 
+@pytest.mark.slow  # compiles two more objectives, about 45 s
 def test_joint_objective_is_the_pooled_loss_of_the_experiments(series):
     """Loss and gradient over both experiments equal the point-weighted mean of the single
     experiments' (1e-6 relative, float64), and a second evaluation does not recompile."""
