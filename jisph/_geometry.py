@@ -283,19 +283,13 @@ def tank(length, wall_height, dr):
     return np.array([[0.0, wall_height], [0.0, 0.0], [length, 0.0], [length, wall_height]])
 
 
-def _kernel_f(r, h):
-    """F = W'(r)/r of the cubic spline (`_kernels.f`) in numpy."""
-    q = r / h
-    s = 10.0 / (7.0 * np.pi * h * h) / (h * h)
-    qo = np.maximum(q, 1.0)
-    return s * np.where(q < 1.0, -3.0 + 2.25 * q, -0.75 * np.clip(2.0 - qo, 0.0, None) ** 2 / qo)
-
-
 def kernel_imbalance(points, others, dr, h):
     """g_i = h Σ_j dr² ∇_i W_ij over `points` and `others` (j ≠ i): zero where particle i sees
     a complete, evenly spaced support; it is what the SPH gradient (6) of a uniform pressure
     leaves at i, in units of that pressure's ρ0-scaled gradient. Returns ``[M, 2]``."""
     from scipy.spatial import cKDTree
+
+    from . import _kernels as K
 
     allp = np.concatenate([points, others])
     tree = cKDTree(allp)
@@ -307,7 +301,7 @@ def kernel_imbalance(points, others, dr, h):
     rij = points[i] - allp[j]
     r = np.linalg.norm(rij, axis=1)
     g = np.zeros_like(points)
-    np.add.at(g, i, (dr * dr * h * _kernel_f(r, h))[:, None] * rij)
+    np.add.at(g, i, (dr * dr * h * np.asarray(K.f(r, h)))[:, None] * rij)
     return g
 
 
