@@ -38,13 +38,30 @@ MAX_REALLOCATIONS = 6  # per chunk, before the run stops with an error
 
 
 def _partition():
-    # jax-md imports flax, e3nn and more (several seconds): only on paths that simulate.
-    # Its module code and its cell-list update mix int32/int64 and float32/int64 operands,
-    # which JAX's strict dtype promotion refuses: jax-md always runs under the standard rule
-    # (our own stages are strict-clean, tests/test_portability.py).
-    with jax.numpy_dtype_promotion("standard"):
-        from jax_md import partition, space
+    # jax-md's package __init__ imports every module (energy, rigid_body, nn with flax and
+    # e3nn): about 10 s and 190 small compiles per process (measured: `sc.simulation()` of a
+    # 602-particle column 12.5 s, 10.1 s of it `import jax_md`), paid by every CLI call.
+    # partition and space need only util and dataclasses, so unless the package is already
+    # imported they are loaded under a bare package module that is dropped again afterwards:
+    # a later `import jax_md` runs the full __init__ and finds these submodules in place.
+    # jax-md's module code and its cell-list update mix int32/int64 and float32/int64
+    # operands, which JAX's strict dtype promotion refuses: jax-md always runs under the
+    # standard rule (our own stages are strict-clean, tests/test_portability.py).
+    import importlib
+    import importlib.util
+    import sys
 
+    with jax.numpy_dtype_promotion("standard"):
+        if "jax_md" in sys.modules:
+            from jax_md import partition, space
+        else:
+            sys.modules["jax_md"] = importlib.util.module_from_spec(
+                importlib.util.find_spec("jax_md"))
+            try:
+                partition = importlib.import_module("jax_md.partition")
+                space = importlib.import_module("jax_md.space")
+            finally:
+                del sys.modules["jax_md"]
     return partition, space
 
 
