@@ -218,7 +218,7 @@ def test_adam_loop_reports_history(twin):
 
 # -- the tutorial notebook --------------------------------------------------------------------
 
-@pytest.mark.slow  # executing the whole calibration notebook (about 1 min)
+# executes the whole calibration notebook (about 1 min)
 def test_notebook_executes(tmp_path, monkeypatch):
     """Run the code cells of notebooks/calibrate_beta.ipynb at its small size (no Jupyter)."""
     nb = json.loads((ROOT / "notebooks" / "calibrate_beta.ipynb").read_text())

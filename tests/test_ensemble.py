@@ -113,7 +113,7 @@ CHILD = textwrap.dedent("""
 """)
 
 
-@pytest.mark.slow  # two host devices in a subprocess (about 30 s)
+# two host devices in a subprocess (about 30 s)
 def test_sharded_ensemble_over_two_devices_matches_single_runs(references, tmp_path):
     out = tmp_path / "members.npz"
     cfg = dict(scene=SCENE, betas=BETAS, chunk=CHUNK, t_end=T_END, out=str(out))

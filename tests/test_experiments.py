@@ -195,7 +195,7 @@ CHILD = textwrap.dedent("""
 """)
 
 
-@pytest.mark.slow  # two host devices in a subprocess (about 40 s)
+# two host devices in a subprocess (about 40 s)
 def test_joint_objective_sharded_over_two_devices(series):
     both = series["objective"]("both")
     loss, grad, levels, _ = both.evaluate(series["start"])
