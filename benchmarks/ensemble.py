@@ -9,8 +9,9 @@ median process CPU time, which the other jobs on a shared machine disturb less.
 Reported: member-steps per second (wall and CPU), particle-steps per second, the ratios
 ensemble/sequential, the compile time of each program, and the CG "lockstep" factor of the
 ensemble (per step, the iterations of the slowest member over the mean: under vmap every member
-waits for the slowest). ``--no-sync B`` (default B = 4) adds the ensemble with jax-md's own per-list rebuild
-decision (under vmap: every list rebuilt at every step) to show what the synchronised rebuild
+waits for the slowest). ``--no-sync B`` (default B = 4) adds the ensemble with jax-md's own
+per-list rebuild decision (under vmap: every list rebuilt at every step) to show what the
+synchronised rebuild
 saves. ``--sharded`` adds a run over 2 host devices (a subprocess with
 XLA_FLAGS=--xla_force_host_platform_device_count=2) for the largest B.
 

@@ -188,7 +188,8 @@ def plot(rows, path):
     import matplotlib.pyplot as plt
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5))
-    styles = {("forward", "none"): ("k", "forward"), ("gradient", "none"): ("tab:gray", "grad none"),
+    styles = {("forward", "none"): ("k", "forward"),
+              ("gradient", "none"): ("tab:gray", "grad none"),
               ("gradient", "step"): ("tab:blue", "grad step"),
               ("gradient", "sqrt"): ("tab:red", "grad sqrt"),
               ("gradient", "sqrt-outer"): ("tab:orange", "grad sqrt (segments only)")}

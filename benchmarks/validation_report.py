@@ -39,7 +39,8 @@ RUNS = [
 QUICK = [("martin_moyce_1952", {"t_end": 0.2}, "smoke"), ]
 # what rows of reports older than the run/revision columns say about themselves
 OLD_RUN, OLD_REVISION = "in or before the report of c5bb33b", "β = 0.94"
-STUDY = ("ozmen_cagatay_2014", (0.05, 0.025, 0.0125), 2.0)  # h0/5, h0/10, h0/20  # spacings, end time (s)
+# spacings (h0/5, h0/10, h0/20) and end time (s)
+STUDY = ("ozmen_cagatay_2014", (0.05, 0.025, 0.0125), 2.0)
 
 
 def _machine() -> str:

@@ -1,4 +1,5 @@
-"""Command line: ``jisph list``, ``jisph run CASE --out DIR``, ``jisph run --resume DIR``, ``jisph validate CASE --out DIR``,
+"""Command line: ``jisph list``, ``jisph run CASE --out DIR``, ``jisph run --resume DIR``,
+``jisph validate CASE --out DIR``,
 ``jisph sweep CASE --vary beta=0.90:0.98:9 --out DIR``.
 
 Exit codes: 0 success; 2 bad input (one-line reason, nothing written); 3 the simulation stopped
