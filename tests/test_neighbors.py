@@ -124,3 +124,24 @@ def test_rebuilds_are_recorded_where_the_skin_is_crossed():
         assert flag == (moved > half_skin), (k, moved, half_skin)
         if flag:
             ref = refs[k + 1]
+
+
+def test_jax_md_loads_without_its_package_init_and_a_later_import_is_complete():
+    """`_partition` loads jax-md's partition and space without the package __init__ (which
+    imports every module, ~10 s per process); afterwards `import jax_md` is the full package
+    with the same submodule objects. In a fresh interpreter, where jax-md is not yet loaded."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from jisph import _neighbors as nb\n"
+        "partition, space = nb._partition()\n"
+        "assert 'jax_md.energy' not in sys.modules and 'jax_md' not in sys.modules\n"
+        "import jax_md\n"
+        "assert jax_md.partition is partition and jax_md.space is space\n"
+        "assert callable(jax_md.energy.soft_sphere_pair) and callable(jax_md.simulate.nve)\n"
+        "print('ok')\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, check=False)
+    assert run.returncode == 0 and run.stdout.strip().endswith("ok"), run.stderr[-3000:]
