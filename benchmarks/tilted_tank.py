@@ -111,7 +111,7 @@ def evolve(theta_deg: float, fill: str, t_end: float) -> dict:
         out["t"].append(float(t))
         out["v_max"].append(float(speed.max()))
         out["v_median"].append(float(np.median(speed)))
-    out["v_max_over_sqrt_gH"] = out["v_max"][-1] / math.sqrt(9.81 * 0.3)
+    out["v_max_over_sqrt_gH"] = out["v_max"][-1] / float(sc.params.u_ref)  # u_ref = √(gH)
     return out
 
 
