@@ -223,6 +223,8 @@ def _validate(s: dict, path) -> None:
     for name in ("length_scale", "time_scale"):
         if not o[name] > 0:
             bad(f"outputs.{name}", o[name], "> 0")
+    if not 0.0 <= o["front_tip"] < 0.5:
+        bad("outputs.front_tip", o["front_tip"], "in [0, 0.5) (a share of the water)")
     for name in ("gauges", "profile_times"):
         for v in o[name]:
             if isinstance(v, bool) or not isinstance(v, (int, float)):

@@ -22,7 +22,7 @@ import numpy as np
 
 from ._cases import Case, load_case
 from ._results import SimulationError
-from ._scenes import Scene, bed_elevation
+from ._scenes import Scene, bed_elevation, front_x
 from ._state import Kind
 
 
@@ -56,7 +56,9 @@ class Result:
       x: ``[X]`` the level grid along the channel (every dr).
       levels: ``[T, X]`` level on the grid; stations: ``[S]`` gauge x (m);
         station_levels: ``[T, S]`` level at the stations.
-      front: ``[T]`` x of the leading active fluid particle + dr/2 (m).
+      front: ``[T]`` the surge front (m): x + dr/2 of the leading active fluid particle, or
+        with ``outputs.front_tip`` > 0 of the particle at which that share of the water is
+        reached counting from the leading one (`_scenes.front_x`).
       outflow: ``[T]`` volume (m² per unit width) that left through the open end so far.
       lost: ``[T]`` fluid particles removed because they left the box (wall leaks) so far.
       snapshots: ``{t: dict(position, velocity, pressure, kind, active)}`` at the profile times.
@@ -304,8 +306,7 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
         samples["levels"].append(measure_level(pos, kind, act, x_grid, dr, bed))
         samples["station_levels"].append(measure_level(pos, kind, act, stations, dr, bed))
         live = (kind == Kind.FLUID) & act
-        samples["front"].append(float(pos[live, 0].max()) + 0.5 * dr if live.any()
-                                else math.nan)
+        samples["front"].append(front_x(pos[live, 0], dr, n_fluid, o["front_tip"]))
         gone = n_fluid - int(np.sum(act[kind == Kind.FLUID]))
         samples["lost"].append(sim.lost)
         samples["outflow"].append((gone - sim.lost) * dr * dr)

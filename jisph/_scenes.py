@@ -124,12 +124,26 @@ def column_collapse(a=0.1, height_ratio=2.0, tank_length=None, dr=0.005, params=
     return Scene(config, spec, g, params, initial_state(g, params, config))
 
 
-def front_position(state, dr) -> float:
-    """x of the leading fluid particle plus dr/2 (the particle's half cell), from the back wall."""
+def front_x(x, dr, n_fluid: int, tip: float = 0.0) -> float:
+    """Surge front from the x of the active fluid particles (m): the downstream edge (x + dr/2)
+    of the particle at which the water counted from the leading particle reaches the fraction
+    `tip` of all `n_fluid` particles (at least the leading particle itself; `tip` = 0: the
+    leading particle). With `tip` > 0 the front holds a fixed share of the water at every
+    resolution; the leading particle alone is the largest of a sample, which runs further ahead
+    the finer the particles are (measured on Martin & Moyce: `_validate.MARTIN_MOYCE_TIP`)."""
+    x = np.asarray(x, dtype=float)
+    if x.size == 0:
+        return math.nan
+    n = min(max(1, int(round(tip * n_fluid))), x.size)
+    return float(np.partition(x, x.size - n)[x.size - n] + 0.5 * dr)
+
+
+def front_position(state, dr, tip: float = 0.0) -> float:
+    """`front_x` of a state, from the back wall."""
     x = np.asarray(state.position)
     fluid = np.asarray(state.kind) == 0
     act = np.asarray(state.active)
-    return float(np.max(x[fluid & act, 0]) + 0.5 * dr)
+    return front_x(x[fluid & act, 0], dr, int(fluid.sum()), tip)
 
 
 def _gate_polyline(case, bed):

@@ -85,8 +85,8 @@ class SceneConfig:
         Measured on Martin & Moyce at β = 0.96: with "divergence_free" the a/dr = 20 run of
         the case file blows up at t = 0.38 s (four particles of the thin film behind the front
         on one spot, ρ* = 1.22 ρ0, P = −0.54 MPa, one at 12.8 m/s) and a/dr = 40 at
-        0.379 s; with "compression" (α = 0.05) both run through (front error 8.1 % and
-        10.0 %). Not the default yet: the validation cases have not been rerun with it.
+        0.379 s; with "compression" (α = 0.05) both run through. Not the library default:
+        the Martin & Moyce, sill and CADAM case files choose it (README Known limits).
       laplacian: the PPE operator. "brookshaw" (default) is eq. (8) as printed; "projection"
         is D(G P) with the gradient (6) and its adjoint divergence, an exact discrete
         projection (see `_pressure.ProjectionSystem`). Measured: the projection leaves a still

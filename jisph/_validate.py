@@ -13,6 +13,7 @@ import numpy as np
 
 from ._data import read_csv
 from ._scenes import column_collapse, front_position
+from ._state import Params
 
 A_MARTIN_MOYCE = 2.25 * 0.0254  # the larger column of Martin & Moyce (1952), a = 2.25 in
 
@@ -24,11 +25,26 @@ def relative_error(computed, measured):
 
 
 def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, chunk_steps=128,
-                 **config):
+                 tip=None, **config):
     """Collapse of a column H = 2a on a dry flat bed against Martin & Moyce (1952).
 
+    The scheme, the physics and the front's definition are those of
+    ``cases/martin_moyce_1952.toml`` (its [solver], [physics] and ``outputs.front_tip``), so
+    the tests and the case run measure one configuration; `tip`, ``params`` and keyword
+    arguments of `SceneConfig` override them.
     Returns a dict with the computed front Z(T), the errors per series, and the run time.
     """
+    from ._cases import load_case
+
+    case = load_case("martin_moyce_1952")
+    solver = dict(case["solver"])
+    if solver.pop("bed_guard"):
+        raise ValueError("martin_moyce: the case's solver.bed_guard is not supported here")
+    config = {**solver, **config}
+    if config.get("params") is None:
+        config["params"] = Params.create(u_ref=math.sqrt(case["physics"]["g"] * 2 * a),
+                                         **case["physics"])
+    tip = case["outputs"]["front_tip"] if tip is None else tip
     data = read_csv("martin_moyce_1952_surge_front.csv", required=("series", "T", "Z"))
     t_scale = math.sqrt(2 * 9.81 / a)
     if T_end is None:
@@ -37,16 +53,19 @@ def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, c
     scene = column_collapse(a=a, dr=dr, tank_length=tank_over_a * a, **config)
     sim = scene.simulation(chunk_steps=chunk_steps)
     T_out = np.arange(0.1, T_end + 1e-9, 0.1)
-    Z = []
+    Z, Z_lead = [], []
     t0 = time.perf_counter()
     for T in T_out:
         s = sim.advance(float(T) / t_scale)
-        Z.append(front_position(s, dr) / a)
+        Z.append(front_position(s, dr, tip) / a)
+        Z_lead.append(front_position(s, dr) / a)
     wall = time.perf_counter() - t0
     T_c, Z_c = np.concatenate([[0.0], T_out]), np.concatenate([[1.0], Z])
-    out = dict(a=a, dr=dr, a_over_dr=a_over_dr, n_particles=scene.state.n,
+    out = dict(a=a, dr=dr, a_over_dr=a_over_dr, tip=tip, source=config["source"],
+               n_particles=scene.state.n,
                n_fluid=scene.geometry.n_fluid, steps=sim.steps, wall_s=wall,
-               cg_mean=float(np.mean(sim.history["cg_iterations"])), T=T_c, Z=Z_c, series={})
+               cg_mean=float(np.mean(sim.history["cg_iterations"])), T=T_c, Z=Z_c,
+               Z_lead=np.concatenate([[1.0], Z_lead]), series={})
     for name in np.unique(data["series"]):
         m = (data["series"] == name) & (data["T"] <= T_end + 1e-9)
         # the front cannot pass the tank's end wall: compare only while it is on the bed

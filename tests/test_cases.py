@@ -92,6 +92,8 @@ def test_every_case_runs_a_few_steps(built):
     ({"physics.beta": 1.5}, r"beta must lie in \(0.0, 1.0\)"),
     ({"solver.laplacian": "magic"}, "laplacian = 'magic'; allowed: projection, brookshaw"),
     ({"geometry.walls": "stairs"}, "geometry.walls = 'stairs'; allowed: 'fitted' or 'lattice'"),
+    ({"outputs.front_tip": 0.5}, r"outputs.front_tip = 0.5; allowed: in \[0, 0.5\)"),
+    ({"outputs.front_tip": -0.01}, r"outputs.front_tip = -0.01; allowed"),
     ({"geometry.walls": "lattice", "geometry.pack": True},
      "geometry.pack = true needs geometry.walls = 'fitted'"),
 ])

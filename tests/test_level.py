@@ -91,3 +91,21 @@ def test_bore_analysis_splits_a_wet_bed_error_at_the_bore():
     # ahead, the computed level is the still level except between the two fronts
     assert b["error_ahead"] == pytest.approx(cmp["error"][ahead].mean())
     assert b["floor_all"] == pytest.approx(0.05 * ahead.sum() / len(t))
+
+
+def test_front_holds_the_tip_share_of_the_water():
+    """`front_x`: the leading particle with tip = 0; with tip > 0 the downstream edge of the
+    particle at which that share of all the water is reached, counting from the leading one,
+    so a lone particle ahead moves the tip = 0 front only."""
+    from jisph._scenes import front_x
+
+    dr = 0.01
+    x = np.arange(200) * dr                       # 200 particles, the leading one at 1.99 m
+    assert front_x(x, dr, 200) == pytest.approx(1.99 + dr / 2)
+    assert front_x(x, dr, 200, tip=0.01) == pytest.approx(1.98 + dr / 2)   # 2 of 200
+    assert front_x(x, dr, 400, tip=0.01) == pytest.approx(1.96 + dr / 2)   # 4 of 400 in all
+    lone = np.append(x, 3.0)
+    assert front_x(lone, dr, 201) == pytest.approx(3.0 + dr / 2)
+    assert front_x(lone, dr, 201, tip=0.01) == pytest.approx(1.99 + dr / 2)
+    assert np.isnan(front_x(np.array([]), dr, 200))
+    assert front_x(x[:1], dr, 200, tip=0.2) == pytest.approx(dr / 2)  # fewer left than the tip
