@@ -130,7 +130,7 @@ def front_x(x, dr, n_fluid: int, tip: float = 0.0) -> float:
     `tip` of all `n_fluid` particles (at least the leading particle itself; `tip` = 0: the
     leading particle). With `tip` > 0 the front holds a fixed share of the water at every
     resolution; the leading particle alone is the largest of a sample, which runs further ahead
-    the finer the particles are (measured on Martin & Moyce: `_validate.MARTIN_MOYCE_TIP`)."""
+    the finer the particles are (measured on Martin & Moyce: cases/martin_moyce_1952.toml)."""
     x = np.asarray(x, dtype=float)
     if x.size == 0:
         return math.nan

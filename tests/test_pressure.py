@@ -97,6 +97,19 @@ def test_static_solid_pairs_give_the_same_operator():
     assert np.all(kind[partner[partner < len(kind)]] == int(jisph.Kind.WALL))
 
 
+@pytest.mark.parametrize("static_solids", [False, True])
+def test_pair_tables_index_at_most_the_padding(static_solids):
+    """The Brookshaw mat-vec gathers its columns without bounds handling (`_row_laplacian`):
+    every index of every pair table lies in [0, N], N being the padding."""
+    sy = _capture("brookshaw", static_solids=static_solids, preconditioner="two_level")[2][
+        "system"]
+    n = sy.s.shape[0]
+    for _, idx, _ in sy.blocks():
+        idx = np.asarray(idx)
+        assert idx.min() >= 0 and idx.max() <= n
+        assert (idx == n).any()  # padding is present, so the appended zero is exercised
+
+
 def test_operator_symmetric(captured):
     _, _, seen = captured
     a = seen["system"]
