@@ -29,7 +29,8 @@ DOCS = ROOT / "docs"
 RUNS = [
     ("martin_moyce_1952", {}, "a/dr = 10 (the default-test resolution)"),
     ("martin_moyce_1952", {"dr": 0.0028575}, "a/dr = 20"),
-    ("martin_moyce_1952", {"dr": 0.00142875}, "a/dr = 40 (the finest of the slow convergence test)"),
+    ("martin_moyce_1952", {"dr": 0.00142875},
+     "a/dr = 40 (the finest of the slow convergence test)"),
     ("koshizuka_1995", {}, "L/dr = 40"),
     ("spheric_test5", {}, "tailwater/dr = 10"),
     ("ozmen_cagatay_2014", {}, "h0/dr = 10 (the README main job), the paper's 9.5 s"),
