@@ -73,8 +73,10 @@ def test_front_converges_with_resolution(coarse):
     a/dr = 10; with the divergence-free source a/dr = 40 blows up at t = 0.379 s (the film
     behind the front clusters).
 
-    Not convergence towards the measurements: the laboratory front also lags through the
-    gate's opening and the bed's friction, neither of which is modelled.
+    Against the measurements (the case runs of docs/validation.md, a/dr = 10, 20, 40): up to
+    t = 0.3 s the front is within 1 % of the data on average (signed +0.5 to +0.8 %); from
+    0.35 s on it lags by 8-9 % on average (at most 11, 14, 14 %) at every resolution, so the
+    last five points carry most of the error.
     """
     runs = [coarse] + [martin_moyce(a_over_dr=k * A_OVER_DR_CI, T_end=float(coarse["T"][-1]))
                        for k in (2, 4)]
