@@ -18,12 +18,13 @@ DATA = pathlib.Path(__file__).parent.parent / "data"
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured (docs/validation.md): mean eq.-(22) error "
-                   "27.5 %, max 279 % over 495 points at dr = 0.0038 m; the computed bore "
-                   "leads the data by 0.075 m at t = 0.156 s and 0.09-0.16 m after (the gate "
-                   "is removed instantly here; the experiment lifted it) and runs at 1.29 "
-                   "against 1.21 m/s; behind the front the error is 30.9 %; ahead of it the "
-                   "digitised still tailwater itself is 9.9 % off the 0.038 m at rest")
+@pytest.mark.xfail(strict=True, reason="measured (docs/validation.md, rerun 2026-12-17 at "
+                   "adf9b87): mean eq.-(22) error 28.5 %, max 232 % over 495 points at dr = "
+                   "0.0038 m; the computed bore leads the data by 0.075 m at t = 0.156 s and "
+                   "0.08-0.16 m after (the gate is removed instantly here; the experiment lifted "
+                   "it) and runs at 1.37 against 1.21 m/s; behind the front the error is 32.0 %; "
+                   "ahead of it the digitised still tailwater itself is 9.9 % off the 0.038 m at "
+                   "rest")
 def test_spheric_test5_profiles_within_5_percent():
     r = jisph.simulate("spheric_test5")
     (cmp,) = compare(r)
