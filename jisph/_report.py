@@ -52,9 +52,13 @@ def write_outputs(result, out: pathlib.Path, plots: bool = True) -> dict:
     cols["outflow_m2"] = result.outflow
     cols["lost_particles"] = result.lost
     units.update(front_m="m", outflow_m2="m^2 per unit width", lost_particles="count")
-    write_csv(out / "gauges.csv", cols, prov + ["outflow = fluid area that left through the "
-                                                 "open end; lost = particles that left the box"],
-              units)
+    tip = o["front_tip"]
+    front = ("front = x + dr/2 of the leading fluid particle" if tip == 0 else
+             f"front = x + dr/2 of the fluid particle at which {tip:g} of the water is reached, "
+             "counting from the leading one (outputs.front_tip)")
+    write_csv(out / "gauges.csv", cols, prov + [front + "; outflow = fluid area that left "
+                                                 "through the open end; lost = particles that "
+                                                 "left the box"], units)
     prof = result.profiles
     if prof:
         cols = {"x_m": result.x, "bed_m": bed_elevation(result.scene.info["bed"], result.x)}
