@@ -80,6 +80,19 @@ def fluid_rows(kind):
     return n if bool(np.all(fluid[:n])) else None
 
 
+def case_params(case, depth: float, dtype):
+    """`Params` of a case's [physics], with u_ref = sqrt(g·depth) (1 without gravity); a bad
+    value is a `CaseError` naming the case file."""
+    from ._cases import CaseError
+
+    phys = dict(case["physics"])
+    try:
+        return Params.create(u_ref=math.sqrt(phys["g"] * depth) if phys["g"] > 0 else 1.0,
+                             dtype=dtype, **phys)
+    except (TypeError, ValueError) as e:
+        raise CaseError(f"{case.path}: [physics]: {e}") from None
+
+
 def _params(params, depth, dtype, **over):
     if params is None:
         params = Params.create(u_ref=math.sqrt(9.81 * depth), **over)
@@ -352,12 +365,7 @@ def channel_scene(case) -> Scene:
         probe = SceneConfig(dr=dr, **solver)
     except ValueError as e:
         raise CaseError(f"{case.path}: [solver]: {e}") from None
-    phys = dict(case["physics"])
-    try:
-        params = Params.create(u_ref=math.sqrt(phys["g"] * depth) if phys["g"] > 0 else 1.0,
-                               dtype=probe.jdtype, **phys)
-    except (TypeError, ValueError) as e:
-        raise CaseError(f"{case.path}: [physics]: {e}") from None
+    params = case_params(case, depth, probe.jdtype)
     if g["closed_end"]:
         config = probe
     else:

@@ -12,8 +12,7 @@ import time
 import numpy as np
 
 from ._data import read_csv
-from ._scenes import column_collapse, front_position
-from ._state import Params
+from ._scenes import case_params, column_collapse, front_position
 
 A_MARTIN_MOYCE = 2.25 * 0.0254  # the larger column of Martin & Moyce (1952), a = 2.25 in
 
@@ -42,11 +41,10 @@ def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, c
         raise ValueError("martin_moyce: the case's solver.bed_guard is not supported here")
     config = {**solver, **config}
     if config.get("params") is None:
-        config["params"] = Params.create(u_ref=math.sqrt(case["physics"]["g"] * 2 * a),
-                                         **case["physics"])
+        config["params"] = case_params(case, 2 * a, config["dtype"])
     tip = case["outputs"]["front_tip"] if tip is None else tip
     data = read_csv("martin_moyce_1952_surge_front.csv", required=("series", "T", "Z"))
-    t_scale = math.sqrt(2 * 9.81 / a)
+    t_scale = math.sqrt(2 * case["physics"]["g"] / a)
     if T_end is None:
         T_end = float(np.max(data["T"]))
     dr = a / a_over_dr
