@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import pathlib
 import platform
@@ -106,6 +107,10 @@ def resolution_study():
     return rows
 
 
+def _mm(v):
+    return "—" if v != v else f"{1e3 * v:.1f}"
+
+
 def _bore_section(r, c):
     """Where a wet-bed comparison's error comes from (`jisph._validate.bore_analysis`)."""
     from jisph._validate import AHEAD_DEPTHS, BORE_RISE
@@ -121,10 +126,15 @@ def _bore_section(r, c):
            f"Over every snapshot: {b['n_ahead']} of {c['n']} points ahead; the data's own error "
            f"there {pct(b['floor_ahead'])} (it adds {pct(b['floor_all'])} to the mean over every "
            f"point); the computed level's error {pct(b['error_ahead'])} ahead and "
-           f"{pct(b['error_behind'])} behind the front.", "",
+           f"{pct(b['error_behind'])} behind the front. If the rest of each snapshot is digitised "
+           "as well as its still water (ahead: mean |measured − still|), a model exact to the "
+           "true surface scores, over every point, "
+           f"{pct(b.get('floor_abs_all', math.nan))} with that error in metres and "
+           f"{pct(b.get('floor_rel_all', math.nan))} with it relative "
+           "(snapshots without points ahead count 0).", "",
            "| t (s) | front measured (m) | front computed (m) | lead (m) | points ahead | "
            "data's own error ahead | computed error ahead | points behind | computed error "
-           "behind |", "|---" * 9 + "|"]
+           "behind | still water off by (mm) | floor, mm | floor, relative |", "|---" * 12 + "|"]
     snaps = [s for s in b["snapshots"] if s["front_measured"] == s["front_measured"]
              and s["front_computed"] == s["front_computed"]]  # both fronts found (not nan)
     if len(snaps) >= 2:
@@ -136,7 +146,10 @@ def _bore_section(r, c):
     for s in b["snapshots"]:
         out.append(f"| {s['t']:.3f} | {s['front_measured']:.3f} | {s['front_computed']:.3f} | "
                    f"{s['lead']:+.3f} | {s['n_ahead']} | {pct(s['floor_ahead'])} | "
-                   f"{pct(s['error_ahead'])} | {s['n_behind']} | {pct(s['error_behind'])} |")
+                   f"{pct(s['error_ahead'])} | {s['n_behind']} | {pct(s['error_behind'])} | "
+                   f"{_mm(s.get('abs_ahead', math.nan))} | "
+                   f"{pct(s.get('floor_abs', math.nan))} | "
+                   f"{pct(s.get('floor_rel', math.nan))} |")
     return out
 
 

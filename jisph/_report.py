@@ -106,6 +106,7 @@ def _comparison_summary(cmp: dict) -> dict:
     if "bore" in cmp:
         b = cmp["bore"]
         out["bore"] = {k: b[k] for k in ("still_level", "n_ahead", "floor_ahead", "floor_all",
+                                         "floor_abs_all", "floor_rel_all",
                                          "error_ahead", "error_behind")}
         out["bore"]["snapshots"] = b["rows"]
     return out
@@ -121,11 +122,17 @@ def _write_bore(path, bore: dict, prov: list) -> None:
         f"ahead = measured points more than {AHEAD_DEPTHS:g} still depths past the measured "
         "front, where the water is at rest; floor_ahead = eq. (22) error of the still level "
         "itself there (the data's own error); error_ahead / error_behind = the computed "
-        "level's eq. (22) error",
+        "level's eq. (22) error; abs_ahead = mean |measured - still level| ahead (m); "
+        "floor_abs / floor_rel = what a model exact to the true surface scores on the "
+        "snapshot's points if the rest of it is digitised as well as its still water, in "
+        "metres / in relative terms",
         f"over all snapshots: {bore['n_ahead']} points ahead, floor {bore['floor_ahead']:.4g} "
         f"(contributes {bore['floor_all']:.4g} to the mean over every point), computed "
-        f"{bore['error_ahead']:.4g} ahead and {bore['error_behind']:.4g} behind"],
-        {"t": "s", "front_measured": "m", "front_computed": "m", "lead": "m"})
+        f"{bore['error_ahead']:.4g} ahead and {bore['error_behind']:.4g} behind; "
+        f"digitisation floors over every point {bore['floor_abs_all']:.4g} (abs), "
+        f"{bore['floor_rel_all']:.4g} (rel)"],
+        {"t": "s", "front_measured": "m", "front_computed": "m", "lead": "m",
+         "abs_ahead": "m"})
 
 
 def _json(v):

@@ -120,7 +120,8 @@ def data_points(case, entry: dict, t_end: float, drop_overturned: bool = False):
 
 BORE_RISE = 0.5  # a bore front is where the level first exceeds the still level by half of it
 BORE_COLUMNS = ("t", "front_measured", "front_computed", "lead", "n_ahead", "n_behind",
-                "floor_ahead", "error_ahead", "error_behind")  # of each `bore_analysis` row
+                "floor_ahead", "error_ahead", "error_behind", "abs_ahead", "floor_abs",
+                "floor_rel")  # of each `bore_analysis` row
 AHEAD_DEPTHS = 2.0  # measured points this many still depths past the measured front are "ahead"
 
 
@@ -140,6 +141,14 @@ def bore_analysis(result, cmp: dict, still_level: float) -> dict:
     where the water must still be at rest. There the exact still level, compared with the data
     by eq. (22), gives the data's own error (the digitisation's floor: no model can do better
     on those points), beside the computed error ahead of and behind the front.
+
+    The still water ahead also shows how well a snapshot was digitised: ``abs_ahead`` is the
+    mean |measured − still level| there (m). If the rest of the snapshot is digitised as well,
+    a model exact to the true surface scores on its points behind the front abs_ahead /
+    measured (``floor_abs``: the same error in metres) or the snapshot's floor_ahead
+    (``floor_rel``: the same relative error), and on the points ahead their own error. A
+    snapshot without points ahead counts 0 (a lower bound). The ``*_all`` figures are means
+    over every point.
     """
     threshold = (1.0 + BORE_RISE) * still_level
     g = result.case["geometry"]
@@ -147,6 +156,7 @@ def bore_analysis(result, cmp: dict, still_level: float) -> dict:
     t, x, meas, err = cmp["t"], cmp["x"], cmp["measured"], cmp["error"]
     ahead = np.zeros(len(t), bool)
     rows = []
+    best = {"abs": np.zeros(len(t)), "rel": np.zeros(len(t))}  # per point, see above
     for tt in np.unique(t):
         m = t == tt
         xf_m = _front(x[m], meas[m], threshold)
@@ -154,13 +164,21 @@ def bore_analysis(result, cmp: dict, still_level: float) -> dict:
         a = m & (x > xf_m + AHEAD_DEPTHS * still_level)
         ahead |= a
         b = m & ~a
+        mad = _mean(np.abs(meas[a] - still_level))
+        if a.any():
+            own = relative_error(still_level, meas[a])
+            best["abs"][a] = best["rel"][a] = own
+            best["abs"][b] = mad / np.abs(meas[b])
+            best["rel"][b] = own.mean()
         rows.append(dict(zip(BORE_COLUMNS, (
             float(tt), xf_m, xf_c, xf_c - xf_m, int(a.sum()), int(b.sum()),
-            _mean(relative_error(still_level, meas[a])), _mean(err[a]), _mean(err[b])))))
+            _mean(relative_error(still_level, meas[a])), _mean(err[a]), _mean(err[b]),
+            mad, _mean(best["abs"][m]), _mean(best["rel"][m])))))
     floor = relative_error(still_level, meas[ahead])
     return dict(still_level=still_level, threshold=threshold, rows=rows, ahead=ahead,
                 n_ahead=int(ahead.sum()), floor_ahead=_mean(floor),
                 floor_all=float(floor.sum() / len(err)) if len(err) else math.nan,
+                floor_abs_all=_mean(best["abs"]), floor_rel_all=_mean(best["rel"]),
                 error_ahead=_mean(err[ahead]), error_behind=_mean(err[~ahead]))
 
 
@@ -190,7 +208,7 @@ def compare(result) -> list:
         if kind == "front":
             d = read_csv(name, required=("T", "Z"))
             a = entry["a"]
-            scale = math.sqrt(2 * 9.81 / a)
+            scale = math.sqrt(2 * case["physics"]["g"] / a)
             t = d["T"] / scale
             keep = (t <= t_run + 1e-12) & (d["T"] > 0)
             if "x_max" in entry:

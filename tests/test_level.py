@@ -60,7 +60,8 @@ def test_result_level_interpolates_and_refuses_outside():
 
 def test_bore_analysis_splits_a_wet_bed_error_at_the_bore():
     """A computed bore 0.1 m ahead of a measured one on still water digitised 2 mm too high:
-    the fronts, the lead, and the data's own error ahead of the bore come out exactly."""
+    the fronts, the lead, the data's own error ahead of the bore and the floors of its
+    registration come out exactly."""
     import types
 
     from jisph._validate import bore_analysis, relative_error
@@ -91,6 +92,13 @@ def test_bore_analysis_splits_a_wet_bed_error_at_the_bore():
     # ahead, the computed level is the still level except between the two fronts
     assert b["error_ahead"] == pytest.approx(cmp["error"][ahead].mean())
     assert b["floor_all"] == pytest.approx(0.05 * ahead.sum() / len(t))
+    # digitisation: the still water ahead reads 2 mm high; the same 2 mm behind the front
+    # are 0.002/meas (0.002/0.09 in the bore), the same relative error 0.002/0.04
+    for row in b["rows"]:
+        assert row["abs_ahead"] == pytest.approx(0.002)
+    assert b["floor_abs_all"] == pytest.approx(
+        (0.05 * ahead.sum() + np.sum(0.002 / meas[~ahead])) / len(t))
+    assert b["floor_rel_all"] == pytest.approx(0.05)
 
 
 def test_front_holds_the_tip_share_of_the_water():
