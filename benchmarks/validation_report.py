@@ -38,6 +38,8 @@ RUNS = [
     ("soares_frazao_2002", {"dr": 0.00833, "t_end": 3.7}, "pool/dr = 3, to t = 3.7 s"),
     ("stoker_1957", {}, "tailwater/dr = 4, to t = 1.5 s (before any reflection)"),
     ("cadam_bump", {}, "reservoir/dr = 15, pool/dr = 3, the gauges' 40 s (a long run)"),
+    ("buchner_2002", {}, "H/dr = 20, wall pressure at 0.2 H"),
+    ("buchner_2002", {"dr": 0.015}, "H/dr = 40"),
 ]
 QUICK = [("martin_moyce_1952", {"t_end": 0.2}, "smoke"), ]
 # what rows of reports older than the run/revision columns say about themselves

@@ -29,12 +29,13 @@ _BED_KEYS = {
 _FLUID_KEYS = {"x0": float, "x1": float, "level": float}
 _GATE_KEYS = {"x": float, "height": float, "speed": float, "lift": float}
 _DATA_KEYS = {"file": str, "kind": str, "t_max": float, "a": float, "x_max": float,
-              "still_level": float}
-DATA_KINDS = ("level", "depth", "front", "profiles")
+              "still_level": float, "probe": int, "H": float, "p_min": float}
+DATA_KINDS = ("level", "depth", "front", "profiles", "pressure")
+P_MIN = 0.2  # default p_min of a "pressure" data set (P = p / (rho0 g H))
 
 
 DATA_COLUMNS = {"level": ("t_s", "x_m", "h_m"), "depth": ("t_s", "x_m", "h_m"), "front": ("T", "Z"),
-                "profiles": ("t_s", "x_cm", "y_cm")}
+                "profiles": ("t_s", "x_cm", "y_cm"), "pressure": ("T", "P")}
 
 
 class CaseError(ValueError):
@@ -229,6 +230,14 @@ def _validate(s: dict, path) -> None:
         for v in o[name]:
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 bad(f"outputs.{name}", o[name], "a list of numbers")
+    for k, pr in enumerate(o["probes"]):
+        if not (isinstance(pr, list) and len(pr) == 2 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in pr)):
+            bad(f"outputs.probes[{k}]", pr, "a point [x, y] (m)")
+        if not (g["x_start"] <= pr[0] <= g["x_end"] and 0.0 <= pr[1] <= g["wall_height"]):
+            bad(f"outputs.probes[{k}]", pr, f"a point with x in [{g['x_start']}, {g['x_end']}] "
+                f"and y in [0, geometry.wall_height = {g['wall_height']}] (m)")
+    o["probes"] = [[float(v) for v in pr] for pr in o["probes"]]
     data = []
     for k, entry in enumerate(o["data"]):
         d = _check_table(entry, _DATA_KEYS, f"{path}: outputs.data[{k}]",
@@ -237,6 +246,23 @@ def _validate(s: dict, path) -> None:
             raise CaseError(f"{path}: outputs.data[{k}].kind = {d['kind']!r}; allowed: "
                             f"{', '.join(DATA_KINDS)}")
         _check_data_file(d, f"{path}: outputs.data[{k}]")
+        for key in ("probe", "H", "p_min"):
+            if key in d and d["kind"] != "pressure":
+                bad(f"outputs.data[{k}].{key}", d[key], f"only with kind 'pressure', not "
+                    f"{d['kind']!r}")
+        if d["kind"] == "pressure":
+            for key in ("probe", "H"):
+                if key not in d:
+                    raise CaseError(f"{path}: outputs.data[{k}]: kind 'pressure' needs {key} ("
+                                    + ("the index of its probe in outputs.probes)" if key ==
+                                       "probe" else "the length that scales T and P, m)"))
+            if not 0 <= d["probe"] < len(o["probes"]):
+                bad(f"outputs.data[{k}].probe", d["probe"], f"an index into outputs.probes "
+                    f"(0 to {len(o['probes']) - 1})" if o["probes"] else "an index into "
+                    "outputs.probes, which is empty")
+            if not d["H"] > 0:
+                bad(f"outputs.data[{k}].H", d["H"], "> 0 (m)")
+            d.setdefault("p_min", P_MIN)
         data.append(d)
     o["data"] = data
 

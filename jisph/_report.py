@@ -48,6 +48,15 @@ def write_outputs(result, out: pathlib.Path, plots: bool = True) -> dict:
         name = f"level_x{xs:+.4f}_m"
         cols[name] = result.station_levels[:, k]
         units[name] = "m"
+    probe_lines = []
+    for k, (px, py) in enumerate(result.probes):
+        name = f"p_probe{k}_Pa"
+        cols[name] = result.probe_pressures[:, k]
+        units[name] = "Pa"
+        probe_lines.append(f"probe {k} at (x, y) = ({px:g}, {py:g}) m")
+    if probe_lines:
+        probe_lines = ["; ".join(probe_lines) + ": the kernel-weighted mean pressure of the "
+                       "active fluid particles within 2h (0 where none: a dry sensor)"]
     cols["front_m"] = result.front
     cols["outflow_m2"] = result.outflow
     cols["lost_particles"] = result.lost
@@ -58,7 +67,7 @@ def write_outputs(result, out: pathlib.Path, plots: bool = True) -> dict:
              "counting from the leading one (outputs.front_tip)")
     write_csv(out / "gauges.csv", cols, prov + [front + "; outflow = fluid area that left "
                                                  "through the open end; lost = particles that "
-                                                 "left the box"], units)
+                                                 "left the box"] + probe_lines, units)
     prof = result.profiles
     if prof:
         cols = {"x_m": result.x, "bed_m": bed_elevation(result.scene.info["bed"], result.x)}
@@ -234,6 +243,27 @@ def plot_result(result, out: pathlib.Path, comparisons=None) -> list:
             _save(fig, out / "front.png")
             plt.close(fig)
             written.append("front.png")
+    for cmp in comparisons:
+        if cmp["kind"] == "pressure" and cmp["n"]:
+            entry = next(e for e in c["outputs"]["data"] if e["file"] == cmp["name"])
+            ph, big_h, k = c["physics"], entry["H"], entry["probe"]
+            ts = math.sqrt(big_h / ph["g"])
+            fig, ax = plt.subplots(figsize=(8, 3.5))
+            ax.plot(result.t / ts, result.probe_pressures[:, k] / (ph["rho0"] * ph["g"] * big_h),
+                    "b-", lw=0.8, label="jisph")
+            ax.plot(cmp["t"] / ts, cmp["measured"], "ko", ms=3, label=pathlib.Path(
+                cmp["name"]).stem + f" (P >= {entry['p_min']:g} compared)")
+            px, py = result.probes[k]
+            ax.set_xlabel("T = t sqrt(g/H)")
+            ax.set_ylabel("P = p / (rho0 g H)")
+            ax.set_title(f"{c.name}: pressure at ({px:g}, {py:g}) m (dr = {c.dr:g} m), mean "
+                         f"eq.(22) error {100 * cmp['mean']:.1f} %", fontsize=9)
+            ax.legend(fontsize=7)
+            fig.tight_layout()
+            name = f"pressure_probe{k}.png"
+            _save(fig, out / name)
+            plt.close(fig)
+            written.append(name)
     g = c["geometry"]
     for t, s in result.snapshots.items():
         fig, ax = plt.subplots(figsize=(min(14, 3 + 10 * (g["x_end"] - g["x_start"])

@@ -45,6 +45,26 @@ def measure_level(position, kind, active, x_stations, dr, bed=None):
     return out
 
 
+def probe_pressure(position, pressure, kind, active, probes, h):
+    """Pressure at each point of `probes` (``[P, 2]``, m): the kernel-weighted (Shepard) mean
+    of the pressures of the active fluid particles within 2h, as SPH codes read a pressure
+    sensor (on a wall the kernel covers the fluid side only). Not the wall particles: their
+    Neumann pressures spike at an impact (Buchner's tank at dr = H/40: 113 % mean error with
+    them, 55 % without). Where no fluid particle is that near the sensor is dry and reads the
+    air's gauge pressure, 0 (host, numpy)."""
+    from . import _kernels as K
+
+    probes = np.asarray(probes, float).reshape(-1, 2)
+    fl = (np.asarray(kind) == Kind.FLUID) & np.asarray(active)
+    x = np.asarray(position)[fl]
+    p = np.asarray(pressure)[fl]
+    r = np.linalg.norm(x[None, :, :] - probes[:, None, :], axis=-1)
+    w = np.asarray(K.w(np.minimum(r, K.SUPPORT * h), h))
+    w = np.where(r < K.SUPPORT * h, w, 0.0)
+    total = w.sum(axis=1)
+    return (w * p).sum(axis=1) / np.where(total > 0, total, 1.0)  # dry: 0
+
+
 @dataclasses.dataclass
 class Result:
     """What a run produced (host arrays).
@@ -61,6 +81,8 @@ class Result:
         reached counting from the leading one (`_scenes.front_x`).
       outflow: ``[T]`` volume (m² per unit width) that left through the open end so far.
       lost: ``[T]`` fluid particles removed because they left the box (wall leaks) so far.
+      probe_pressures: ``[T, P]`` pressure (Pa) at the case's ``outputs.probes``
+        (`probe_pressure`).
       snapshots: ``{t: dict(position, velocity, pressure, kind, active)}`` at the profile times.
       error: the `SimulationError` that stopped the run early, or None.
       wall_time: seconds of wall time of the run (compilation included).
@@ -80,6 +102,12 @@ class Result:
     snapshots: dict
     error: Optional[SimulationError]
     wall_time: float
+    probe_pressures: Optional[np.ndarray] = None
+
+    @property
+    def probes(self) -> np.ndarray:
+        """``[P, 2]`` the probe points (m) of `probe_pressures`."""
+        return np.asarray(self.case["outputs"]["probes"], float).reshape(-1, 2)
 
     @property
     def state(self):
@@ -148,7 +176,7 @@ def _frame_indices(times: np.ndarray, interval: float) -> set:
     return marks
 
 
-_SAMPLES = ("t", "levels", "station_levels", "front", "outflow", "lost")
+_SAMPLES = ("t", "levels", "station_levels", "front", "outflow", "lost", "probe_pressures")
 _SNAP_FIELDS = ("position", "velocity", "pressure", "kind", "active")
 CASE_FILE = "case.json"
 
@@ -276,6 +304,7 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     x_grid = np.linspace(g["x_start"], g["x_end"], n_grid + 1)
     o = case["outputs"]
     stations = np.asarray(o["gauges"], float) * o["length_scale"]
+    probes = np.asarray(o["probes"], float).reshape(-1, 2)
     times = _sample_times(case, t_end)
     prof = set(np.round(np.asarray(o["profile_times"], float) * o["time_scale"], 12).tolist())
     n_fluid = scene.geometry.n_fluid
@@ -310,13 +339,15 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
         gone = n_fluid - int(np.sum(act[kind == Kind.FLUID]))
         samples["lost"].append(sim.lost)
         samples["outflow"].append((gone - sim.lost) * dr * dr)
+        samples["probe_pressures"].append(probe_pressure(
+            pos, st.pressure, kind, act, probes, float(sim.params.h_over_dr) * dr))
         samples["t"].append(t)
         if round(t, 12) in prof:
             snaps[float(t)] = {k: np.asarray(getattr(st, k)) for k in _SNAP_FIELDS}
 
     def frame(k, stopped=None):
         if frames is not None:
-            frames.write(sim, k, _stacked(samples, len(stations)), snaps,
+            frames.write(sim, k, _stacked(samples, len(stations), len(probes)), snaps,
                          _time.perf_counter() - t0, stopped)
 
     try:
@@ -344,17 +375,19 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     finally:
         if bar is not None:
             bar.close()
-    arr = _stacked(samples, len(stations))
+    arr = _stacked(samples, len(stations), len(probes))
     return Result(case=case, scene=scene, simulation=sim, t=arr["t"], x=x_grid,
                   levels=arr["levels"], stations=stations,
                   station_levels=arr["station_levels"], front=arr["front"],
                   outflow=arr["outflow"], lost=arr["lost"], snapshots=snaps, error=error,
-                  wall_time=_time.perf_counter() - t0)
+                  wall_time=_time.perf_counter() - t0, probe_pressures=arr["probe_pressures"])
 
 
-def _stacked(samples: dict, n_stations: int) -> dict:
+def _stacked(samples: dict, n_stations: int, n_probes: int) -> dict:
     out = {k: np.asarray(v) for k, v in samples.items()}
     out["station_levels"] = out["station_levels"].reshape(len(out["t"]), n_stations)
+    out["probe_pressures"] = np.asarray(out["probe_pressures"], float).reshape(
+        len(out["t"]), n_probes)
     return out
 
 
@@ -389,6 +422,11 @@ def _restore(frame, sim, samples, snaps, frames, times):
         else:  # a frame from before this key existed ("rebuilt"): -1, unknown for its steps
             sim.history[key] = [-1] * len(a["history_time"])
     for key in _SAMPLES:
+        if f"sample_{key}" not in a:  # a frame from before probes: none were sampled
+            if key == "probe_pressures" and not frames.case["outputs"]["probes"]:
+                samples[key] = [np.zeros(0)] * len(a["sample_t"])
+                continue
+            raise ValueError(f"{frame.path}: the frame has no samples {key!r}")
         samples[key] = list(a[f"sample_{key}"])
     for j, t in enumerate(meta["snapshot_times"]):
         snaps[float(t)] = {f: a[f"snap{j}_{f}"] for f in _SNAP_FIELDS}
@@ -413,7 +451,9 @@ def load_result(run_dir) -> Result:
     n_grid = int(round((g["x_end"] - g["x_start"]) / case.dr))
     o = case["outputs"]
     stations = np.asarray(o["gauges"], float) * o["length_scale"]
-    smp = {k: a[f"sample_{k}"] for k in _SAMPLES}
+    smp = {k: a[f"sample_{k}"] for k in _SAMPLES if f"sample_{k}" in a}
+    probes = np.asarray(o["probes"], float).reshape(-1, 2)
+    smp.setdefault("probe_pressures", np.zeros((len(smp["t"]), 0)))
     snaps = {float(t): {f: a[f"snap{j}_{f}"] for f in _SNAP_FIELDS}
              for j, t in enumerate(meta["snapshot_times"])}
     return Result(case=case, scene=scene, simulation=None, t=smp["t"],
@@ -421,4 +461,6 @@ def load_result(run_dir) -> Result:
                  stations=stations,
                  station_levels=smp["station_levels"].reshape(len(smp["t"]), len(stations)),
                  front=smp["front"], outflow=smp["outflow"], lost=smp["lost"], snapshots=snaps,
-                 error=meta.get("stopped"), wall_time=float(meta["wall_time"]))
+                 error=meta.get("stopped"), wall_time=float(meta["wall_time"]),
+                 probe_pressures=np.asarray(smp["probe_pressures"], float).reshape(
+                     len(smp["t"]), len(probes)))

@@ -190,8 +190,10 @@ def _mean(v):
 def compare(result) -> list:
     """Eq. (22) against every data set the case lists in ``[outputs] data``.
 
-    kinds: "level" (columns t_s, x_m, h_m: the level at (x, t); only depths h > 2 dr, which
-    the particles resolve, since eq. 22 divides by h; only t <= t_max, x <= x_max), "depth"
+    kinds: "pressure" (T, P with T = t sqrt(g/H), P = p / (rho0 g H) at the entry's probe;
+    only P >= p_min), "level" (columns t_s, x_m, h_m: the level at (x, t); only depths
+    h > 2 dr, which the particles resolve, since eq. 22 divides by h; only t <= t_max,
+    x <= x_max), "depth"
     (the same columns and rules; h is the depth above the bed, compared with
     `Result.depth`), "front" (T, Z with T = t sqrt(2g/a),
     Z = front/a from the back wall; optional series; only Z <= x_max/a), "profiles"
@@ -216,6 +218,17 @@ def compare(result) -> list:
             t, meas = t[keep], d["Z"][keep]
             x = meas * a
             comp = (np.interp(t, result.t, result.front) - x0) / a
+        elif kind == "pressure":
+            d = read_csv(name, required=("T", "P"))
+            ph = case["physics"]
+            big_h, k = entry["H"], entry["probe"]
+            t = d["T"] * math.sqrt(big_h / ph["g"])
+            keep = (t <= t_run + 1e-12) & (d["P"] >= entry["p_min"])
+            o = np.argsort(t[keep], kind="stable")
+            t, meas = t[keep][o], d["P"][keep][o]
+            x = np.full_like(t, result.probes[k, 0])
+            comp = np.interp(t, result.t, result.probe_pressures[:, k]) / (
+                ph["rho0"] * ph["g"] * big_h)
         else:  # "level", "depth", "profiles"
             t, x, meas = data_points(case, entry, t_run)
             comp = result.depth(x, t) if kind == "depth" else result.level(x, t)

@@ -18,7 +18,7 @@ CASES = sorted(available_cases())
 def test_all_the_cases_are_there():
     assert set(CASES) == {"ozmen_cagatay_2014", "soares_frazao_2002", "koshizuka_1995",
                           "martin_moyce_1952", "still_tank", "spheric_test5", "stoker_1957",
-                          "cadam_bump"}
+                          "cadam_bump", "buchner_2002"}
 
 
 @pytest.fixture(scope="module", params=CASES)
@@ -94,12 +94,52 @@ def test_every_case_runs_a_few_steps(built):
     ({"geometry.walls": "stairs"}, "geometry.walls = 'stairs'; allowed: 'fitted' or 'lattice'"),
     ({"outputs.front_tip": 0.5}, r"outputs.front_tip = 0.5; allowed: in \[0, 0.5\)"),
     ({"outputs.front_tip": -0.01}, r"outputs.front_tip = -0.01; allowed"),
+    ({"outputs.probes": [[0.5]]}, r"outputs.probes\[0\] = \[0.5\]; allowed: a point \[x, y\]"),
+    ({"outputs.probes": [[1.5, 0.1]]}, r"outputs.probes\[0\] = \[1.5, 0.1\]; allowed: a point "
+     r"with x in \[0.0, 1.0\]"),
     ({"geometry.walls": "lattice", "geometry.pack": True},
      "geometry.pack = true needs geometry.walls = 'fitted'"),
 ])
 def test_bad_overrides_name_the_key(over, match):
     with pytest.raises((CaseError, ValueError), match=match):
         load_case("still_tank", **over).build()
+
+
+def test_probes_read_hydrostatic_pressure_in_still_water():
+    """A probe in the still tank reads rho g (H - y): in the water (0.5, 0.25) and on the side
+    wall's surface (1.0, 0.1), where its kernel covers the fluid side only (the still tank's
+    scheme holds the bed pressure to 0.8 %); a probe above the water is dry and reads 0."""
+    probes = [[0.5, 0.25], [1.0, 0.1], [0.5, 0.59]]
+    r = jisph.simulate(load_case("still_tank", t_end=0.1, **{"outputs.probes": probes}))
+    ph = r.case["physics"]
+    expect = ph["rho0"] * ph["g"] * (0.5 - np.array(probes)[:2, 1])
+    assert r.probe_pressures.shape == (len(r.t), 3)
+    np.testing.assert_allclose(r.probe_pressures[-1, :2], expect, rtol=0.02)
+    assert np.all(r.probe_pressures[:, 2] == 0.0)
+    np.testing.assert_allclose(r.probes, probes)
+
+
+def test_pressure_data_are_compared_at_their_probe_in_scaled_units():
+    """A "pressure" data set: T = t sqrt(g/H), P = p/(rho0 g H) at its probe, only P >= p_min
+    (0.2): a probe series equal to the data gives no error, and the points compared are those
+    of the impact and after (T >= 2.5), not the scatter about 0 before it."""
+    import types
+
+    from jisph._data import read_csv
+    from jisph._validate import compare
+
+    case = load_case("buchner_2002")
+    d = read_csv("buchner_2002_pressure_P1_digitised_pysph.csv", required=("T", "P"))
+    big_h, g, rho = 0.6, case["physics"]["g"], case["physics"]["rho0"]
+    o = np.argsort(d["T"])
+    t = d["T"][o] * np.sqrt(big_h / g)
+    fake = types.SimpleNamespace(case=case, t=t, probes=np.array(case["outputs"]["probes"]),
+                                 probe_pressures=(d["P"][o] * rho * g * big_h)[:, None])
+    (cmp,) = compare(fake)
+    keep = d["P"] >= 0.2
+    assert cmp["kind"] == "pressure" and cmp["n"] == keep.sum() > 50
+    assert cmp["max"] < 1e-12  # the series is the data
+    assert np.all(cmp["t"] * np.sqrt(g / big_h) >= 2.5)
 
 
 def _case_file(tmp_path, text):
@@ -122,7 +162,17 @@ def _case_file(tmp_path, text):
     ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
      "bed = [{shape = 'circle'}]\n", "shape = 'circle'; allowed"),
     ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
-     "[outputs]\ndata = [{file = 'x.csv', kind = 'pressure'}]\n", "kind = 'pressure'"),
+     "[outputs]\ndata = [{file = 'x.csv', kind = 'force'}]\n", "kind = 'force'; allowed"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "[outputs]\ndata = [{file = 'buchner_2002_pressure_P1_digitised_pysph.csv', "
+     "kind = 'pressure', H = 0.6}]\n", "kind 'pressure' needs probe"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "[outputs]\nprobes = [[1.0, 0.1]]\ndata = [{file = "
+     "'buchner_2002_pressure_P1_digitised_pysph.csv', kind = 'pressure', probe = 1, H = 0.6}]\n",
+     r"probe = 1; allowed: an index into outputs.probes \(0 to 0\)"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "[outputs]\ndata = [{file = 'martin_moyce_1952_surge_front.csv', kind = 'front', "
+     "a = 0.05, H = 0.6}]\n", "H = 0.6; allowed: only with kind 'pressure', not 'front'"),
     ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
      "[outputs]\ndata = [{file = 'martin_moyce_1952_surge_front.csv', kind = 'front', "
      "a = 0.05, still_level = 0.03}]\n", "still_level = 0.03 applies to kind 'profiles' only"),

@@ -24,7 +24,10 @@ DATA = pathlib.Path(__file__).parent.parent / "data"
                    "0.08-0.16 m after (the gate is removed instantly here; the experiment lifted "
                    "it) and runs at 1.37 against 1.21 m/s; behind the front the error is 32.0 %; "
                    "ahead of it the digitised still tailwater itself is 9.9 % off the 0.038 m at "
-                   "rest")
+                   "rest (7.4 and 7.1 mm too high at the first two snapshots), so a model exact "
+                   "to the true surface would score 4.8 % (the still water's error in mm carried "
+                   "over each snapshot) or 6.2 % (relative): the 5 % gate is out of reach of "
+                   "these data (docs/validation.md, bore section)")
 def test_spheric_test5_profiles_within_5_percent():
     r = jisph.simulate("spheric_test5")
     (cmp,) = compare(r)
