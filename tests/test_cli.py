@@ -82,7 +82,7 @@ def test_sweep_runs_members_in_one_compile(tmp_path):
 # -- frames, restart and plots ---------------------------------------------------------------
 
 RUN_MM = ("run", "martin_moyce_1952", "--t-end", "0.1", "--set", "run.frame_interval=0.02",
-          "--quiet")
+          "--set", "outputs.probes=[[0.03, 0.01], [0.8, 0.01]]", "--quiet")  # wet, then dry
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +114,20 @@ def test_run_writes_frames_for_paraview(uninterrupted):
     assert len(mesh.points) == int(arrays["active"].sum())
     assert {"pressure", "velocity", "density", "kind", "free_surface"} <= set(mesh.point_data)
     assert abs(meta["t"] - 0.1) < 1e-12
+
+
+def test_gauges_carry_the_pressure_probes(uninterrupted):
+    """gauges.csv has a column per probe, its point in the header: the probe in the collapsing
+    column reads water pressure, the one far downstream stays dry (0)."""
+    import numpy as np
+
+    text = (uninterrupted / "gauges.csv").read_text()
+    assert "probe 0 at (x, y) = (0.03, 0.01) m; probe 1 at (x, y) = (0.8, 0.01) m" in text
+    rows = [line for line in text.splitlines() if not line.startswith("#")]
+    names = rows[0].split(",")
+    data = np.array([[float(v) for v in r.split(",")] for r in rows[1:]])
+    p0, p1 = data[:, names.index("p_probe0_Pa")], data[:, names.index("p_probe1_Pa")]
+    assert np.all(p0[1:] > 100.0) and np.all(p1 == 0.0)
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path, uninterrupted):
