@@ -49,9 +49,9 @@ def probe_pressure(position, pressure, kind, active, probes, h):
     """Pressure at each point of `probes` (``[P, 2]``, m): the kernel-weighted (Shepard) mean
     of the pressures of the active fluid particles within 2h, as SPH codes read a pressure
     sensor (on a wall the kernel covers the fluid side only). Not the wall particles: their
-    Neumann pressures spike at an impact (Buchner's tank at dr = H/40: 113 % mean error with
-    them, 55 % without). Where no fluid particle is that near the sensor is dry and reads the
-    air's gauge pressure, 0 (host, numpy)."""
+    Neumann pressures spike at an impact (a prototype of Buchner's tank at dr = H/40, over the
+    63 points with P >= 0.1: 113 % mean error with them, 55 % without). Where no fluid
+    particle is that near the sensor is dry and reads the air's gauge pressure, 0 (host)."""
     from . import _kernels as K
 
     probes = np.asarray(probes, float).reshape(-1, 2)
