@@ -186,8 +186,11 @@ class SceneConfig:
         tangential motion: a numerical wall friction, present with μ = 0. Measured: on the
         22° slope of tests/data/drain.toml (μ = 0) a one-particle film slides at
         0.06-0.16 m/s and 154 of 168 particles have left by 1.5 s (166 by 8 s) with "full";
-        all 168 by 1.0 s with "normal". Martin & Moyce (a/dr = 10): the front runs further
-        ahead of the data with "normal" (7.5 % against 4.2 %); the hump at dr = 0.05 over
+        all 168 by 1.0 s with "normal". Martin & Moyce (a/dr = 10): with the divergence-free
+        source and the leading particle the front runs further ahead of the data with
+        "normal" (7.5 % against 4.2 %); with its case file (compression source, 2 % front)
+        "normal" removes its late lag (3.0 % against 3.5 %; last five points +0.5 against
+        −8.2 %); the hump at dr = 0.05 over
         9.5 s: Ritter 18.1 % (full 17.6 %), outflow 0.45 against 0.30 m², 5 lost particles
         against 16. Not the default: it changes the flood waves a lot and no measured data
         here decides between the two. "brookshaw" only (the projection operator implies its
