@@ -95,6 +95,8 @@ def _check_table(entry, keys: dict, where: str, required=None):
         t = keys[k]
         if t is float and (isinstance(v, bool) or not isinstance(v, (int, float))):
             raise CaseError(f"{where}.{k} = {v!r}: expected a number")
+        if t is int and isinstance(v, bool):
+            raise CaseError(f"{where}.{k} = {v!r}: expected an integer")
         if t is not float and not isinstance(v, t):
             raise CaseError(f"{where}.{k} = {v!r}: expected {_type_name(t)}")
     missing = [k for k in (required or keys) if k not in entry]
@@ -263,6 +265,8 @@ def _validate(s: dict, path) -> None:
             if not d["H"] > 0:
                 bad(f"outputs.data[{k}].H", d["H"], "> 0 (m)")
             d.setdefault("p_min", P_MIN)
+            if not d["p_min"] > 0:
+                bad(f"outputs.data[{k}].p_min", d["p_min"], "> 0 (eq. 22 divides by P)")
         data.append(d)
     o["data"] = data
 

@@ -245,14 +245,13 @@ def plot_result(result, out: pathlib.Path, comparisons=None) -> list:
             written.append("front.png")
     for cmp in comparisons:
         if cmp["kind"] == "pressure" and cmp["n"]:
-            entry = next(e for e in c["outputs"]["data"] if e["file"] == cmp["name"])
-            ph, big_h, k = c["physics"], entry["H"], entry["probe"]
+            ph, big_h, k = c["physics"], cmp["H"], cmp["probe"]
             ts = math.sqrt(big_h / ph["g"])
             fig, ax = plt.subplots(figsize=(8, 3.5))
             ax.plot(result.t / ts, result.probe_pressures[:, k] / (ph["rho0"] * ph["g"] * big_h),
                     "b-", lw=0.8, label="jisph")
             ax.plot(cmp["t"] / ts, cmp["measured"], "ko", ms=3, label=pathlib.Path(
-                cmp["name"]).stem + f" (P >= {entry['p_min']:g} compared)")
+                cmp["name"]).stem + f" (P >= {cmp['p_min']:g} compared)")
             px, py = result.probes[k]
             ax.set_xlabel("T = t sqrt(g/H)")
             ax.set_ylabel("P = p / (rho0 g H)")

@@ -164,15 +164,15 @@ def bore_analysis(result, cmp: dict, still_level: float) -> dict:
         a = m & (x > xf_m + AHEAD_DEPTHS * still_level)
         ahead |= a
         b = m & ~a
+        own = relative_error(still_level, meas[a])  # the data's own error ahead
         mad = _mean(np.abs(meas[a] - still_level))
         if a.any():
-            own = relative_error(still_level, meas[a])
             best["abs"][a] = best["rel"][a] = own
             best["abs"][b] = mad / np.abs(meas[b])
             best["rel"][b] = own.mean()
         rows.append(dict(zip(BORE_COLUMNS, (
             float(tt), xf_m, xf_c, xf_c - xf_m, int(a.sum()), int(b.sum()),
-            _mean(relative_error(still_level, meas[a])), _mean(err[a]), _mean(err[b]),
+            _mean(own), _mean(err[a]), _mean(err[b]),
             mad, _mean(best["abs"][m]), _mean(best["rel"][m])))))
     floor = relative_error(still_level, meas[ahead])
     return dict(still_level=still_level, threshold=threshold, rows=rows, ahead=ahead,
@@ -233,7 +233,11 @@ def compare(result) -> list:
             t, x, meas = data_points(case, entry, t_run)
             comp = result.depth(x, t) if kind == "depth" else result.level(x, t)
         err = relative_error(comp, meas)
-        row = dict(name=name, kind=kind, n=int(len(err)),
+        if kind == "pressure":
+            extra = dict(probe=k, H=big_h, p_min=entry["p_min"])
+        else:
+            extra = {}
+        row = dict(name=name, kind=kind, n=int(len(err)), **extra,
                    mean=float(err.mean()) if len(err) else math.nan,
                    max=float(err.max()) if len(err) else math.nan,
                    t=t, x=x, measured=meas, computed=comp, error=err)

@@ -174,6 +174,14 @@ def _case_file(tmp_path, text):
      "[outputs]\ndata = [{file = 'martin_moyce_1952_surge_front.csv', kind = 'front', "
      "a = 0.05, H = 0.6}]\n", "H = 0.6; allowed: only with kind 'pressure', not 'front'"),
     ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "[outputs]\nprobes = [[1.0, 0.1]]\ndata = [{file = "
+     "'buchner_2002_pressure_P1_digitised_pysph.csv', kind = 'pressure', probe = 0, H = 0.6, "
+     "p_min = 0.0}]\n", r"p_min = 0.0; allowed: > 0"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
+     "[outputs]\nprobes = [[1.0, 0.1]]\ndata = [{file = "
+     "'buchner_2002_pressure_P1_digitised_pysph.csv', kind = 'pressure', probe = true, "
+     "H = 0.6}]\n", "probe = True: expected an integer"),
+    ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
      "[outputs]\ndata = [{file = 'martin_moyce_1952_surge_front.csv', kind = 'front', "
      "a = 0.05, still_level = 0.03}]\n", "still_level = 0.03 applies to kind 'profiles' only"),
     ("[geometry]\nfluid = [{x0 = 0.0, x1 = 0.5, level = 0.2}]\n"
