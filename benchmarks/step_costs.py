@@ -41,7 +41,7 @@ from jax import lax
 import jisph
 from jisph import _neighbors as nb
 from jisph import _operators as ops
-from jisph._pressure import _row_laplacian, coarse_layout, make_cg_solve
+from jisph._pressure import row_laplacian, coarse_layout, make_cg_solve
 from jisph._step import coarse_aggregates
 
 from benchmarks._common import timings
@@ -206,7 +206,7 @@ def measure(n_target, dtype):
     loop = 50
 
     def laplacian(sy, v):  # L alone: the pair tables' row sums, no copy map, no surface weights
-        return jnp.concatenate([_row_laplacian(aa, ii, v, v[rows]) for rows, ii, aa in sy.blocks()]
+        return jnp.concatenate([row_laplacian(aa, ii, v, v[rows]) for rows, ii, aa in sy.blocks()]
                                + [jnp.zeros(n - sum(ii.shape[0] for _, ii, _ in sy.blocks()),
                                             v.dtype)])
 

@@ -25,7 +25,8 @@ from ._results import Code, SimulationError, describe  # noqa: E402
 from ._scenes import Scene, column_collapse, still_tank  # noqa: E402
 from ._simulate import CapacityWarning, ConvergenceWarning, LostWarning, Simulation  # noqa: E402,E501
 from ._state import Kind, Params, ParticleState  # noqa: E402
-from ._step import SceneConfig, StepInfo, initial_state, make_step  # noqa: E402
+from ._schemes import SCHEMES, Scheme, get_scheme  # noqa: E402
+from ._step import SceneConfig, StepInfo, initial_state, make_step, scene_config  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -38,4 +39,5 @@ __all__ = [
     "PPESystem", "Params", "ParticleState", "Scene", "SceneConfig", "Simulation",
     "SimulationError", "SolveInfo", "StepInfo", "column_collapse", "dense_solve", "describe",
     "initial_state", "make_cg_solve", "make_step", "still_tank",
+    "SCHEMES", "Scheme", "get_scheme", "scene_config",
 ]

@@ -17,6 +17,8 @@ import math
 import pathlib
 import tomllib
 
+from ._schemes import DEFAULT_SCHEME, SCHEMES, get_scheme, stage_names
+
 CASES_DIR = pathlib.Path(__file__).resolve().parent.parent / "cases"
 DEFAULTS = CASES_DIR / "defaults.toml"
 
@@ -129,6 +131,16 @@ def _check_data_file(entry: dict, where: str) -> None:
             raise CaseError(f"{where}: still_level = {entry['still_level']!r} must be > 0 (m)")
 
 
+def _scheme_key_default(key):
+    """The value a ``[scheme]`` key is typed by (the default scheme's), or None if unknown:
+    the section holds `name` and any stage of `Scheme` (decisions.md D1)."""
+    if key == "name":
+        return DEFAULT_SCHEME
+    if key in stage_names():
+        return getattr(SCHEMES[DEFAULT_SCHEME], key)
+    return None
+
+
 def _merge(defaults: dict, case: dict, path) -> dict:
     out = copy.deepcopy(defaults)
     for section, table in case.items():
@@ -138,6 +150,13 @@ def _merge(defaults: dict, case: dict, path) -> dict:
         if not isinstance(table, dict):
             raise CaseError(f"{path}: {section} = {table!r} must be a table [{section}]")
         for key, value in table.items():
+            if section == "scheme":
+                default = _scheme_key_default(key)
+                if default is None:
+                    raise CaseError(f"{path}: unknown key scheme.{key}; allowed in [scheme]: "
+                                    f"name, {', '.join(stage_names())}")
+                out[section][key] = _coerce(value, default, f"{path}: scheme.{key}")
+                continue
             if key not in defaults[section]:
                 raise CaseError(f"{path}: unknown key {section}.{key}; allowed in [{section}]: "
                                 f"{', '.join(defaults[section])}")
@@ -149,6 +168,10 @@ def _merge(defaults: dict, case: dict, path) -> dict:
 def _override(settings: dict, key: str, value, path) -> None:
     if "." in key:
         section, name = key.split(".", 1)
+        if section == "scheme" and _scheme_key_default(name) is not None:
+            settings[section][name] = _coerce(value, _scheme_key_default(name),
+                                              f"override {key}")
+            return
         if section not in settings or name not in settings[section]:
             raise CaseError(f"override {key!r}: no such key (case {path})")
     else:
@@ -166,6 +189,12 @@ def _override(settings: dict, key: str, value, path) -> None:
 def _validate(s: dict, path) -> None:
     def bad(key, value, allowed):
         raise CaseError(f"{path}: {key} = {value!r}; allowed: {allowed}")
+
+    stages = dict(s["scheme"])
+    try:
+        get_scheme(stages.pop("name"), **stages)
+    except ValueError as e:
+        raise CaseError(f"{path}: [scheme]: {e}") from None
 
     if not s["resolution"]["dr"] > 0:
         bad("resolution.dr", s["resolution"]["dr"], "a spacing > 0 (m)")
@@ -226,8 +255,6 @@ def _validate(s: dict, path) -> None:
     for name in ("length_scale", "time_scale"):
         if not o[name] > 0:
             bad(f"outputs.{name}", o[name], "> 0")
-    if not 0.0 <= o["front_tip"] < 0.5:
-        bad("outputs.front_tip", o["front_tip"], "in [0, 0.5) (a share of the water)")
     for name in ("gauges", "profile_times"):
         for v in o[name]:
             if isinstance(v, bool) or not isinstance(v, (int, float)):

@@ -155,3 +155,11 @@ def concentration_gradient(p: Pairs, m, rho, h, dr, r_tensile=0.2, n_tensile=4):
     corr = 1.0 + r_tensile * (p.w / w_dr) ** n_tensile
     coef = (m / rho_j) * corr * p.f * p.mask
     return jnp.sum(coef[..., None] * p.rij, axis=1)
+
+
+def position_divergence(p: Pairs, m, rho):
+    """∇·r_i = −Σ_j (m/ρ_j) r_ij·∇_i W_ij, 2 for a complete support in 2D and less where the
+    support is cut (the free-surface test of Lee et al. 2008). Returns ``[R]``."""
+    rho_j = jnp.where(p.mask > 0, gather(rho, p.idx), 1.0)
+    return -jnp.sum((m / rho_j) * p.r2 * p.f * p.mask, axis=1)
+

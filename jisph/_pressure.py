@@ -36,7 +36,7 @@ from jax import lax
 from ._operators import gather
 
 
-def _row_laplacian(a, idx, y, own):
+def row_laplacian(a, idx, y, own):
     """Σ_j a_ij (y_i − y_j) on the rows of a pair table (`own` = y_i).
 
     The columns are gathered from y with a zero appended, so the padding index N is an
@@ -93,7 +93,7 @@ class PPESystem:
 
     def matvec(self, x):
         y = self.expand(self.s * x)
-        ly = jnp.concatenate([_row_laplacian(a, idx, y, y[rows])
+        ly = jnp.concatenate([row_laplacian(a, idx, y, y[rows])
                               for rows, idx, a in self.blocks()])
         return self.s * self.reduce(ly) + (1.0 - self.s**2) * x
 

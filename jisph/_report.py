@@ -61,10 +61,8 @@ def write_outputs(result, out: pathlib.Path, plots: bool = True) -> dict:
     cols["outflow_m2"] = result.outflow
     cols["lost_particles"] = result.lost
     units.update(front_m="m", outflow_m2="m^2 per unit width", lost_particles="count")
-    tip = o["front_tip"]
-    front = ("front = x + dr/2 of the leading fluid particle" if tip == 0 else
-             f"front = x + dr/2 of the fluid particle at which {tip:g} of the water is reached, "
-             "counting from the leading one (outputs.front_tip)")
+    front = ("front = the largest x where the kernel sum of the fluid reaches 0.5 "
+             "(docs/decisions.md D7)")
     write_csv(out / "gauges.csv", cols, prov + [front + "; outflow = fluid area that left "
                                                  "through the open end; lost = particles that "
                                                  "left the box"] + probe_lines, units)
@@ -101,6 +99,8 @@ def write_outputs(result, out: pathlib.Path, plots: bool = True) -> dict:
         cg_failures=int(sim.cg_failures), reallocations=sim.reallocations,
         lost_particles=int(sim.lost), outflow_m2=float(result.outflow[-1]),
         guarded_positions=int(np.sum(hist["guarded"])),
+        rejected_steps=int(getattr(sim, "rejected", 0)),
+        scheme=result.scene.config.scheme.describe(),
         neighbour_rebuilds=int(np.sum(np.asarray(hist["rebuilt"]) == 1)),
         comparisons=[_comparison_summary(cmp) for cmp in comparisons],
         stopped=None if result.error is None else str(result.error), versions=_versions())

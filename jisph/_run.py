@@ -4,10 +4,8 @@ The level is measured from the particles every `run.sample_interval` seconds (de
 on a grid every dr along the whole channel and at the case's gauge stations, and at the
 profile times; `Result.level(x, t)` interpolates linearly between grid points and samples.
 
-Level (`measure_level`): at a station x, the highest active fluid particle whose x lies within
-dr of the station, plus dr/2 (its half cell); where none does, the bed there is dry and the
-level is the bed elevation. Accuracy: ±dr/2 on a resolved surface (tested on a flat and a
-sloped surface); on breaking fronts and splashes it reports the highest particle.
+Level and front are read one way for every case (`_reading`, decisions.md D7): where the kernel
+sum of the fluid reaches 0.5, which ignores lone droplets and spray.
 """
 
 from __future__ import annotations
@@ -22,27 +20,20 @@ import numpy as np
 
 from ._cases import Case, load_case
 from ._results import SimulationError
-from ._scenes import Scene, bed_elevation, front_x
+from . import _reading
+from ._scenes import Scene, bed_elevation
 from ._state import Kind
 
 
-def measure_level(position, kind, active, x_stations, dr, bed=None):
-    """Water-surface elevation above y = 0 at `x_stations` (host, numpy; see module doc)."""
+def measure_level(position, kind, active, x_stations, dr, bed=None, h=None):
+    """Water-surface elevation above y = 0 at `x_stations` (host; `_reading.level`): where the
+    kernel sum of the active fluid reaches 0.5, or the bed where it does not (dry). `h`: the
+    smoothing length (default 1.2 dr)."""
     x = np.asarray(position)
     fl = (np.asarray(kind) == Kind.FLUID) & np.asarray(active)
-    px, py = x[fl, 0], x[fl, 1]
     xs = np.asarray(x_stations, float)
     floor = np.zeros_like(xs) if bed is None else bed_elevation(bed, xs)
-    out = floor.copy()
-    if len(px) == 0:
-        return out
-    order = np.argsort(px)
-    px, py = px[order], py[order]
-    lo = np.searchsorted(px, xs - dr, side="right")
-    hi = np.searchsorted(px, xs + dr, side="left")
-    for k in np.nonzero(hi > lo)[0]:
-        out[k] = max(floor[k], py[lo[k]:hi[k]].max() + 0.5 * dr)
-    return out
+    return _reading.level(x[fl], xs, dr, floor, 1.2 * dr if h is None else h)
 
 
 def probe_pressure(position, pressure, kind, active, probes, h):
@@ -76,9 +67,7 @@ class Result:
       x: ``[X]`` the level grid along the channel (every dr).
       levels: ``[T, X]`` level on the grid; stations: ``[S]`` gauge x (m);
         station_levels: ``[T, S]`` level at the stations.
-      front: ``[T]`` the surge front (m): x + dr/2 of the leading active fluid particle, or
-        with ``outputs.front_tip`` > 0 of the particle at which that share of the water is
-        reached counting from the leading one (`_scenes.front_x`).
+      front: ``[T]`` the surge front (m), `_reading.front`.
       outflow: ``[T]`` volume (m² per unit width) that left through the open end so far.
       lost: ``[T]`` fluid particles removed because they left the box (wall leaks) so far.
       probe_pressures: ``[T, P]`` pressure (Pa) at the case's ``outputs.probes``
@@ -332,10 +321,11 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     def sample(t):
         st = sim.state
         pos, kind, act = (np.asarray(a) for a in (st.position, st.kind, st.active))
-        samples["levels"].append(measure_level(pos, kind, act, x_grid, dr, bed))
-        samples["station_levels"].append(measure_level(pos, kind, act, stations, dr, bed))
+        h = float(sim.params.h_over_dr) * dr
+        samples["levels"].append(measure_level(pos, kind, act, x_grid, dr, bed, h))
+        samples["station_levels"].append(measure_level(pos, kind, act, stations, dr, bed, h))
         live = (kind == Kind.FLUID) & act
-        samples["front"].append(front_x(pos[live, 0], dr, n_fluid, o["front_tip"]))
+        samples["front"].append(_reading.front(pos[live], dr, h))
         gone = n_fluid - int(np.sum(act[kind == Kind.FLUID]))
         samples["lost"].append(sim.lost)
         samples["outflow"].append((gone - sim.lost) * dr * dr)

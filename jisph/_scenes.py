@@ -13,8 +13,9 @@ import numpy as np
 from . import _geometry as geo
 from . import _kernels as K
 from ._neighbors import NeighborSpec
+from ._schemes import get_scheme
 from ._state import Kind, Params
-from ._step import SceneConfig, initial_state
+from ._step import SceneConfig, initial_state, scene_config
 
 
 class GeometryWarning(UserWarning):
@@ -103,16 +104,10 @@ def still_tank(length=1.0, depth=0.5, dr=0.02, wall_height=None, params=None,
                reference_density="lattice", **config_kw):
     """Water at rest, `depth` deep, in an open-top tank of the given length.
 
-    Hydrostatics is this scene's whole content, so unless told otherwise it uses the scheme that
-    keeps it: the exact-projection operator, stabilised with ε = 1e-3, and the free surface
-    carried by the kernel's truncated support instead of the detection rule (11) (see
-    `SceneConfig.free_surface`; with rule (11) the surface rows are an unstable equilibrium).
+    It runs the default scheme like every scene (`config_kw` may name another scheme or
+    override its stages, `scene_config`).
     """
-    config_kw.setdefault("laplacian", "projection")
-    if config_kw["laplacian"] == "projection":
-        config_kw.setdefault("free_surface", "kernel")
-        config_kw.setdefault("projection_stabilisation", 1e-3)
-    config = SceneConfig(dr=dr, **config_kw)
+    config = scene_config(dr, **config_kw)
     params = _params(params, depth, config.jdtype)
     wall_height = depth * 1.2 if wall_height is None else wall_height
     poly = geo.tank(length, wall_height, dr)
@@ -126,7 +121,7 @@ def still_tank(length=1.0, depth=0.5, dr=0.02, wall_height=None, params=None,
 def column_collapse(a=0.1, height_ratio=2.0, tank_length=None, dr=0.005, params=None,
                     **config_kw):
     """A column a wide and height_ratio·a high against the left wall of a dry flat tank."""
-    config = SceneConfig(dr=dr, **config_kw)
+    config = scene_config(dr, **config_kw)
     height = height_ratio * a
     params = _params(params, height, config.jdtype)
     tank_length = 8.0 * a if tank_length is None else tank_length
@@ -137,26 +132,13 @@ def column_collapse(a=0.1, height_ratio=2.0, tank_length=None, dr=0.005, params=
     return Scene(config, spec, g, params, initial_state(g, params, config))
 
 
-def front_x(x, dr, n_fluid: int, tip: float = 0.0) -> float:
-    """Surge front from the x of the active fluid particles (m): the downstream edge (x + dr/2)
-    of the particle at which the water counted from the leading particle reaches the fraction
-    `tip` of all `n_fluid` particles (at least the leading particle itself; `tip` = 0: the
-    leading particle). With `tip` > 0 the front holds a fixed share of the water at every
-    resolution; the leading particle alone is the largest of a sample, which runs further ahead
-    the finer the particles are (measured on Martin & Moyce: cases/martin_moyce_1952.toml)."""
-    x = np.asarray(x, dtype=float)
-    if x.size == 0:
-        return math.nan
-    n = min(max(1, int(round(tip * n_fluid))), x.size)
-    return float(np.partition(x, x.size - n)[x.size - n] + 0.5 * dr)
+def front_position(state, dr, h=None) -> float:
+    """The surge front of a state (m, `_reading.front`); `h` default 1.2 dr."""
+    from . import _reading
 
-
-def front_position(state, dr, tip: float = 0.0) -> float:
-    """`front_x` of a state, from the back wall."""
     x = np.asarray(state.position)
-    fluid = np.asarray(state.kind) == 0
-    act = np.asarray(state.active)
-    return front_x(x[fluid & act, 0], dr, int(fluid.sum()), tip)
+    live = (np.asarray(state.kind) == 0) & np.asarray(state.active)
+    return _reading.front(x[live], dr, 1.2 * dr if h is None else h)
 
 
 def _gate_polyline(case, bed):
@@ -257,8 +239,9 @@ def bed_elevation(polyline, x):
 
 
 def _guard_polyline(case, bed):
-    """`SceneConfig.bed_guard` of a channel: its bed surface between the end walls (a function
-    of x), the back-wall face and the end-wall face (None for an open end)."""
+    """`SceneConfig.bed_polyline` of a channel: its bed surface between the end walls (a
+    function of x), the back-wall face and the end-wall face (None for an open end); None
+    where the bed is not a function of x (a rectangular obstacle's vertical faces)."""
     from ._cases import CaseError
 
     g = case["geometry"]
@@ -267,8 +250,7 @@ def _guard_polyline(case, bed):
     pts.append((g["x_end"], float(bed_elevation(bed, np.array([g["x_end"] - 1e-12]))[0])))
     xs = [p[0] for p in pts]
     if any(b <= a for a, b in zip(xs, xs[1:])):
-        raise CaseError(f"{case.path}: solver.bed_guard needs a bed that is a function of x "
-                        "(no rectangular obstacles)")
+        return None  # a rectangular obstacle: no polyline, the bed guard does not run
     return (tuple(xs), tuple(p[1] for p in pts), float(g["x_start"]),
             float(g["x_end"]) if g["closed_end"] else None)
 
@@ -348,8 +330,13 @@ def channel_scene(case) -> Scene:
     else:
         geom = geo.build([bed], fluid, dr)
     solver = dict(case["solver"])
-    if solver.pop("bed_guard", False):
-        solver["bed_guard"] = _guard_polyline(case, bed)
+    stages = dict(case["scheme"])
+    try:
+        solver["scheme"] = get_scheme(stages.pop("name"), **stages)
+    except ValueError as e:
+        raise CaseError(f"{case.path}: [scheme]: {e}") from None
+    if solver["scheme"].bed_guard:
+        solver["bed_polyline"] = _guard_polyline(case, bed)
     if gate is not None:
         if removed:
             warnings.warn(f"{case.path}: geometry.gate: {removed} fluid particles of the blocks "

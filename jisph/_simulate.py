@@ -16,6 +16,7 @@ stops with `SimulationError` (step, time, cause), keeping the last good state.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time as _time
 import warnings
@@ -64,14 +65,15 @@ def make_chunk(step, n_steps: int, remat: bool = False):
         tiny = 16 * jnp.finfo(dtype).eps * jnp.maximum(1.0, jnp.abs(t_target))
         zero = StepInfo(jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
                         jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
-                        jnp.zeros((), jnp.int32), jnp.asarray(False), jnp.asarray(False))
+                        jnp.zeros((), jnp.int32), jnp.asarray(False), jnp.asarray(False),
+                        jnp.asarray(False))
 
         def run(carry):
             (new, nl, code), info = step(carry, params, t_target)
             bad = (code & STOP) != 0
             kept = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), carry[0], new)
-            info = StepInfo(info.dt, info.cg_iterations, info.cg_residual, info.v_max,
-                            info.n_surface, info.lost, info.guarded, info.rebuilt, ~bad)
+            info = dataclasses.replace(info, taken=info.taken & ~bad,
+                                       rejected=info.rejected & ~bad)
             return (kept, nl, code), info
 
         def body(carry, _):
@@ -146,6 +148,7 @@ class Simulation:
         self.trace_count = 0
         self.reallocations: list = []
         self.cg_failures = 0
+        self.rejected = 0  # steps rejected and retried with half the Δt (adaptive rule)
         self.history: dict = {k: [] for k in ("time", "dt", "cg_iterations", "cg_residual",
                                                "v_max", "n_surface", "lost", "guarded",
                                                "rebuilt")}
@@ -232,6 +235,8 @@ class Simulation:
             taken = np.asarray(infos.taken)
             if taken.any():
                 self._record(infos, taken)
+            if not code & int(RECOVERABLE):  # a chunk that is rerun counts once, when rerun
+                self.rejected += int(np.sum(np.asarray(infos.rejected)))
             # a step that overflowed a table also computed its other checks from an incomplete
             # table: recover first, and judge the step again once it has been rerun
             if code & int(FATAL) and not code & int(RECOVERABLE):

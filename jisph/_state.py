@@ -99,15 +99,19 @@ class Params:
       mu: dynamic viscosity μ (Pa·s) of eqs. (2), (9).
       rho0: reference density of the fluid (kg/m³).
       g: gravitational acceleration (m/s², acting along −y).
-      cfl: factor of the time-step rule (10): dt = cfl · dr / v_max.
+      cfl: factor C of the adaptive time-step rule, Δt ≤ C · dr / v_max (`_stages.next_time_step`;
+        the "farmani2019" scheme's eq. (10) keeps the paper's 0.1). Default 0.2 (decisions.md D6).
       h_over_dr: smoothing length ratio h/dr (paper: 1.2).
       eta_over_h: η/h of eqs. (8), (9) (paper: 0.1).
       surface_width: ε of the smooth free-surface indicator, as a fraction of ρ0 (used only when
         the scene asks for the smooth indicator; the hard rule (11) is ε → 0).
       source_relaxation: α of the "mixed" and "compression" PPE sources (weight of the
-        density-invariant term).
+        density-invariant term per step).
+      density_relaxation: τ/√(h/g) of the "relaxed" source (the flood scheme's): a density
+        error decays over τ = density_relaxation · √(h/g), independent of Δt (decisions.md D2).
       u_ref: velocity floor (m/s) in eq. (10), guarding v_max = 0 at start; typically sqrt(g H).
-      shift_coefficient: A of the particle shift δr = −A h² ∇C per step (Lind et al. 2012).
+      shift_coefficient: A of the particle shift δr = −A h |u| Δt ∇C (Skillen et al. 2013:
+        A ≈ 1-6; decisions.md D4).
     """
 
     beta: Array
@@ -121,6 +125,7 @@ class Params:
     source_relaxation: Array
     u_ref: Array
     shift_coefficient: Array
+    density_relaxation: Array
 
     @classmethod
     def create(
@@ -130,13 +135,14 @@ class Params:
         mu=1.0e-3,
         rho0=1000.0,
         g=9.81,
-        cfl=0.1,
+        cfl=0.2,
         h_over_dr=1.2,
         eta_over_h=0.1,
         surface_width=0.01,
         source_relaxation=0.05,
         u_ref=1.0,
-        shift_coefficient=0.01,
+        shift_coefficient=2.0,
+        density_relaxation=1.0,
         dtype=jnp.float64,
     ) -> "Params":
         """Build `Params` from floats with the paper's defaults (section 3 and 5)."""
@@ -144,7 +150,7 @@ class Params:
             beta=beta, mu=mu, rho0=rho0, g=g, cfl=cfl, h_over_dr=h_over_dr,
             eta_over_h=eta_over_h, surface_width=surface_width,
             source_relaxation=source_relaxation, u_ref=u_ref,
-            shift_coefficient=shift_coefficient,
+            shift_coefficient=shift_coefficient, density_relaxation=density_relaxation,
         )
         for name, v in values.items():
             try:
@@ -162,6 +168,7 @@ class Params:
         _check_positive("u_ref", u_ref)
         if float(shift_coefficient) < 0:
             raise ValueError(f"Params.shift_coefficient must be >= 0, got {shift_coefficient!r}")
+        _check_positive("density_relaxation", density_relaxation)
         if float(mu) < 0:
             raise ValueError(f"Params.mu must be >= 0, got {mu!r}")
         if float(g) < 0:

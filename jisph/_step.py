@@ -33,22 +33,19 @@ from jax import lax
 from . import _kernels as K
 from . import _neighbors as nb
 from . import _operators as ops
-from ._pressure import (PPESystem, ProjectionSystem, aggregates, coarse_layout,
+from ._pressure import (PPESystem, ProjectionSystem, row_laplacian, aggregates, coarse_layout,
                         make_cg_solve)
-from ._results import Code
+from . import _stages as stages
+from ._results import RECOVERABLE, Code
+from ._schemes import DEFAULT_SCHEME, SCHEMES, Scheme, get_scheme, stage_names
 from ._state import Kind, ParticleState, Params
 
-SOURCES = ("mixed", "density_invariant", "divergence_free", "compression")
-DIVERGENCE_FORMS = ("difference", "paper")
-SURFACE_RULES = ("hard", "smooth", "kernel")
-LAPLACIANS = ("projection", "brookshaw")
-WALL_SOURCES = ("full", "normal")
-PRECONDITIONERS = ("auto", "jacobi", "two_level")
 # "auto" uses the two-level preconditioner from this many particles (Brookshaw operator only).
 # Measured (ms per step, Jacobi against two-level, PySPH's dam-break geometry, first 0.05 s):
 # 2.0k 16.4 / 17.6, 4.4k 42.6 / 32.4, 9.3k 115 / 79; Martin & Moyce a/dr = 20 (2.0k), whole
 # run: 55 / 72 s. Below it the coarse factorisation and solves cost more than they save.
 AUTO_TWO_LEVEL_MIN = 3000
+PRECONDITIONERS = ("auto", "jacobi", "two_level")
 
 
 def uses_two_level(config, n_particles: int) -> bool:
@@ -60,182 +57,83 @@ def uses_two_level(config, n_particles: int) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
-    """Static (trace-time) choices of a scene.
+    """Static (trace-time) choices of a scene: its numerical `scheme` and its scene data.
+
+    The scheme's stages are read through the config (``config.source`` is
+    ``config.scheme.source``); build a config with scheme overrides by `scene_config`.
 
     Attributes:
       dr: initial particle spacing (m).
+      scheme: the `Scheme` (default: "flood"; `_schemes.SCHEMES`).
       dtype: "float64" or "float32".
       viscosity: trace the viscous term (9); False skips stage 1 and the viscous part of 2.
       open_end_x: x beyond which fluid leaves the domain (free outfall), or None (closed).
       park: ``(x0, y0, spacing, columns)`` of the parking lattice where fluid that left is put
         (slot i at (x0 + (i mod columns)·spacing, y0 − (i div columns)·spacing)), one slot per
-        particle and farther apart than the list cutoff, so parked particles never interact and
-        never crowd a cell; required with `open_end_x`.
-      source: PPE right-hand side. "density_invariant" is eq. (19) as printed,
-        (ρ0 − ρ*)/(ρ0 Δt²); "divergence_free" (default) is ∇·u*/Δt (Cummins & Rudman 1999);
-        "mixed" is ∇·u*/Δt + α (ρ0 − ρ*)/(ρ0 Δt²) with α = Params.source_relaxation (Asai et
-        al. 2012). Measured in a still tank (dr = 0.02): the printed source puts the rows under
-        the free surface into tension (their summation density is 0.997 ρ0, above β ρ0) and
-        blows up within 0.5 s; "mixed" with the projection operator excites its near-null
-        (particle-scale) modes and blows up in one step; "divergence_free" stays bounded.
-        "compression" is "mixed" with the density term on compressed particles only,
-        ∇·u*/Δt + α min(ρ0 − ρ*, 0)/(ρ0 Δt²) (the clamp of the density error to compression
-        that IISPH and position-based fluids use): it pushes apart particles that collapse
-        onto each other and never pulls the under-dense rows at a free surface into tension.
-        Measured on Martin & Moyce at β = 0.96: with "divergence_free" the a/dr = 20 run of
-        the case file blows up at t = 0.38 s (four particles of the thin film behind the front
-        on one spot, ρ* = 1.22 ρ0, P = −0.54 MPa, one at 12.8 m/s) and a/dr = 40 at
-        0.379 s; with "compression" (α = 0.05) both run through. Not the library default:
-        the Martin & Moyce, sill and CADAM case files choose it (README Known limits).
-      laplacian: the PPE operator. "brookshaw" (default) is eq. (8) as printed; "projection"
-        is D(G P) with the gradient (6) and its adjoint divergence, an exact discrete
-        projection (see `_pressure.ProjectionSystem`). Measured: the projection leaves a still
-        tank 100× quieter at first (0.3 % of g·dt against 48 % in the surface row) and gives a
-        better bed pressure, but costs 7× per mat-vec and 2× the CG iterations, and its wall
-        rows hold back thin fronts; (8) is the default for flood waves.
-      divergence_form: "difference" (default; exact for uniform flow) or "paper" (eq. 7);
-        used for the source with the "brookshaw" operator (the projection operator implies the
-        difference form).
-      free_surface: "smooth" (default; a C¹ ramp of width Params.surface_width = ε around the
-        threshold of eq. 11, exactly 1 in the bulk, differentiable in β) or "hard" (eq. 11 as
-        printed, the limit ε → 0). Measured: with the hard rule a particle flipping across
-        β ρ0 under the still part of the hump reservoir throws a few particles out at 11 m/s
-        (dr = 0.02, t = 0.13 s); with ε = 0.01 the same run is clean and CG needs 25 % fewer
-        iterations.
-        "kernel" (projection operator only; the still tank's default): no detection; every
-        active fluid particle carries a pressure unknown, and P = 0 beyond the free surface
-        is carried by the truncated kernel support of the gradient (6) and of its adjoint
-        divergence: the missing neighbours of a surface particle act as a pressure-free
-        exterior, and D∘G has no constant null vector because (6) of a uniform pressure is
-        not zero where the support is cut. β plays no part. Measured (benchmarks/
-        still_water_modes, 0.3 x 0.2 m tank, dr = 0.02): with the rule (11) every operator
-        has unstable lattice modes (projection 19.6 /s, Brookshaw 6.8 /s, growing without
-        oscillation); with "kernel" and projection_stabilisation ε = 1e-4, 1e-3, 1e-2 the
-        leading rates are 0.002, 0.008, 0.04 /s (neutral), but 11.6 /s with ε = 0. The
-        1 m x 0.5 m tank (ε = 1e-3) stays at v_max = 1.1e-4 √(gH) for 3 s with the bed
-        pressure 0.8 % above ρgH. Its thin fronts lag: Martin & Moyce (a/dr = 10) front
-        error 12.1 % against 4.1 % with Brookshaw and "smooth".
-      wall_unknowns: which wall particles carry a pressure unknown. "wetted" (default): every
-        wall particle with a fluid neighbour inside 2h; "density": rule (11) as for fluid
-        (ρ* ≥ β ρ0) and a fluid neighbour. Measured: with "density" the dry bed ahead of a
-        surge is P = 0 and lets the thin tip through the wall (hump, dr = 0.025, t = 0.1 s;
-        Martin & Moyce, a/dr = 20, T = 3.7); "wetted" holds it. With the projection operator
-        "wetted" wall rows brake a thin tip to a halt (Martin & Moyce, a/dr = 20, T > 4.6).
-      shifting: Fickian particle shifting (Lind et al. 2012) after the correction, tangential
-        only on free-surface particles, coefficient Params.shift_coefficient. Off by default:
-        in the still tank it did not stop the growth of particle-scale swirls at the
-        free-surface/wall corners (A = 0.01 and 0.1 measured).
-      wall_guard: after the correction, a fluid particle closer than dr/2 to wall particles
-        loses its velocity into the solid along their wall normals, keeping the tangential
-        part (`_wall_guard`; not in the paper; a safeguard for fast impacts: without it a
-        plunging jet at the lee toe of the hump went through the three wall layers at
-        t = 4.3 s, dr = 0.02).
-      lost_particles: a fluid particle that leaves the search box (a wall leak or a splash over
-        it) is "remove"d (parked, counted per step in StepInfo.lost, warned about) or makes the
-        run "stop" (LEFT_DOMAIN). None (default): "remove" where the scene has a parking
-        lattice (open ends), else "stop".
-      blow_up_speed: a fluid speed above this multiple of Params.u_ref (≈ sqrt(g H)) stops
-        the run (BLOW_UP) instead of letting the time step collapse towards zero.
-      clamp_negative_pressure: set P < 0 to 0 after the solve (a common ISPH stabiliser).
+        particle and farther apart than the list cutoff; required with `open_end_x`.
+      lost_particles: a fluid particle that leaves the search box is "remove"d (parked,
+        counted in StepInfo.lost, warned about) or makes the run "stop" (LEFT_DOMAIN). None
+        (default): "remove" where the scene has a parking lattice (open ends), else "stop".
+      blow_up_speed: a fluid speed above this multiple of Params.u_ref stops the run (BLOW_UP).
       cg_rtol: relative residual at which CG stops; 0 (default) chooses by dtype: 1e-6 in
-        float64, 1e-4 in float32 (whose rounding floor, measured on the collapse of Martin &
-        Moyce, is a true residual of about 1e-5: a float32 solve asked for 1e-6 never gets
-        there and reports every step as not converged).
+        float64, 1e-4 in float32 (its rounding floor is a true residual of about 1e-5).
       cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
       max_step_displacement: largest displacement per step, in dr, that the neighbour list
-        covers; a larger one stops the run (STEP_TOO_LARGE).
+        covers. With the adaptive time step a step past it is rejected and retried with half
+        the Δt (StepInfo.rejected); with eq. (10) it stops the run (STEP_TOO_LARGE).
       skin: jax-md dr_threshold in dr.
       dt_max: upper bound of Δt (s), or None.
-      projection_stabilisation: ε ≥ 0; with laplacian="projection" the PPE operator becomes
-        D∘G + ε ρ0³ L (L of eq. 8), which damps D∘G's particle-scale null modes (measured in a
-        still tank: CG 20-35 iterations instead of about 220; surface-corner swirls remain).
-      gate: ``(rows, speed, t_stop)``: the solid particles `rows` (a tuple of indices: the
-        wall and dummy lines of a gate, `_geometry.add_body`) move upwards at `speed` (m/s)
-        from t = 0 until `t_stop` (s), then stay where they are. Their velocity enters the
-        viscous term (no slip), the PPE source and the wall guard as that of a moving wall;
-        their pairs with the other solids are not static and are left out (the gate and the
-        bed are separate bodies). None: every solid is fixed.
-      bed_guard: ``(xs, ys, x_lo, x_hi)``: the bed surface as a polyline that is a function of
-        x, and the end-wall faces (x_hi None for an open end). After the correction a fluid
-        particle found below the bed surface or beyond an end-wall face is put back onto it
-        and loses its velocity into the wall; counted per step (StepInfo.guarded) and warned
-        about (not in the paper; a safeguard, like wall_guard, against particles that slip
-        between the wall particles of a slope: measured on the sill's lee slope).
-      preconditioner: of the PPE's CG. "jacobi": the diagonal; "two_level" (Brookshaw operator
-        only): Jacobi plus an additive coarse correction over square aggregates of particles
-        (`_pressure.preconditioner`), whose dense coarse matrix of at most `coarse_size`
-        aggregates is factorised once per step; "auto" (default): "two_level" with the
-        Brookshaw operator from `AUTO_TWO_LEVEL_MIN` particles, else "jacobi". Same solution
-        (to cg_rtol), fewer iterations: measured on PySPH's dam break (benchmarks/peer
-        geometry, first 0.05 s), CG 195 -> 26 iterations and 115 -> 79 ms per step at 9.3k
-        particles; 320 -> 37 and 571 -> 227 ms at 27.9k.
-      coarse_size: the largest number of aggregates of "two_level"; the aggregate side is
-        chosen from it and the particle count.
+      gate: ``(rows, speed, t_stop)``: the solid particles `rows` (the wall and dummy lines of
+        a gate, `_geometry.add_body`) move upwards at `speed` (m/s) from t = 0 until `t_stop`
+        (s). Their velocity enters the viscous term, the PPE source and the wall guard as that
+        of a moving wall; their pairs with the other solids are left out. None: no gate.
+      bed_polyline: ``(xs, ys, x_lo, x_hi)``: the bed surface as a polyline that is a function
+        of x, and the end-wall faces (x_hi None for an open end), for the scheme's bed guard.
+        None: the scene has no such bed and the guard does not run.
+      preconditioner: of the PPE's CG. "jacobi", "two_level" (Brookshaw only: Jacobi plus an
+        additive coarse correction over square aggregates, `_pressure.preconditioner`) or
+        "auto" (two_level with the Brookshaw operator from `AUTO_TWO_LEVEL_MIN` particles).
+      coarse_size: the largest number of aggregates of "two_level".
       static_solid_pairs: find the pairs between two solid particles once (walls and dummies
-        never move; `_neighbors.SolidPairs`) instead of pruning and evaluating them with the
-        rest of the pair table every step. Needs particles ordered fluid first
-        (`NeighborSpec.fluid_rows`) and the Brookshaw operator; otherwise ignored. Same
-        operator, same trajectory (to rounding: the PPE sums its terms in another order).
-      wall_source: the divergence source of the wall rows of the PPE (with the divergence-free
-        or mixed source; the density-invariant term is zero on solid rows either way). "full"
-        (default) is ∇·u* at the wall particle from every velocity difference, as on fluid
-        rows; "normal" keeps
-        only the differences along the wall normal (`_operators.normal_divergence`). Fluid
-        sliding along the discrete wall particles compresses the support of the wall particle
-        ahead and opens that of the one behind, so with "full" the wall pressures brake
-        tangential motion: a numerical wall friction, present with μ = 0. Measured: on the
-        22° slope of tests/data/drain.toml (μ = 0) a one-particle film slides at
-        0.06-0.16 m/s and 154 of 168 particles have left by 1.5 s (166 by 8 s) with "full";
-        all 168 by 1.0 s with "normal". Martin & Moyce (a/dr = 10): with the divergence-free
-        source and the leading particle the front runs further ahead of the data with
-        "normal" (7.5 % against 4.2 %); with its case file (compression source, 2 % front)
-        "normal" removes its late lag (3.0 % against 3.5 %; last five points +0.5 against
-        −8.2 %); the hump at dr = 0.05 over
-        9.5 s: Ritter 18.1 % (full 17.6 %), outflow 0.45 against 0.30 m², 5 lost particles
-        against 16. Not the default: it changes the flood waves a lot and no measured data
-        here decides between the two. "brookshaw" only (the projection operator implies its
-        own divergence). In a still tank (Brookshaw, dr = 0.02, 1 s) it makes no difference
-        (v_max 0.050 against 0.076 √(gH) at 1 s, 0.013 both in the middle).
+        never move; `_neighbors.SolidPairs`). Needs particles ordered fluid first and the
+        Brookshaw operator; otherwise ignored. Same operator, same trajectory to rounding.
     """
 
     dr: float
+    scheme: Scheme = dataclasses.field(default_factory=get_scheme)
     dtype: str = "float64"
     viscosity: bool = True
     open_end_x: Optional[float] = None
     park: Optional[tuple] = None
-    source: str = "divergence_free"
-    laplacian: str = "brookshaw"
-    wall_unknowns: str = "wetted"
-    shifting: bool = False
-    wall_guard: bool = True
     lost_particles: Optional[str] = None
     blow_up_speed: float = 20.0
-    divergence_form: str = "difference"
-    free_surface: str = "smooth"
-    clamp_negative_pressure: bool = False
     cg_rtol: float = 0.0
     cg_maxiter: int = 1000
     max_step_displacement: float = 0.25
     skin: float = 0.6
     dt_max: Optional[float] = None
-    projection_stabilisation: float = 0.0
-    bed_guard: Optional[tuple] = None
+    bed_polyline: Optional[tuple] = None
     gate: Optional[tuple] = None
-    wall_source: str = "full"
     preconditioner: str = "auto"
     coarse_size: int = 512
     static_solid_pairs: bool = True
+
+    def __getattr__(self, name):
+        # the scheme's stages read through the config (only called for names not found)
+        if name != "scheme" and name in stage_names():
+            return getattr(self.scheme, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def __post_init__(self):
         def need(name, value, allowed):
             if value not in allowed:
                 raise ValueError(f"SceneConfig.{name} = {value!r}; allowed: {', '.join(allowed)}")
 
-        need("source", self.source, SOURCES)
-        need("divergence_form", self.divergence_form, DIVERGENCE_FORMS)
-        need("laplacian", self.laplacian, LAPLACIANS)
-        need("wall_unknowns", self.wall_unknowns, ("density", "wetted"))
-        need("wall_source", self.wall_source, WALL_SOURCES)
+        if isinstance(self.scheme, str):
+            object.__setattr__(self, "scheme", get_scheme(self.scheme))
+        if not isinstance(self.scheme, Scheme):
+            raise ValueError(f"SceneConfig.scheme = {self.scheme!r}; allowed: a Scheme or one "
+                             f"of {', '.join(SCHEMES)}")
         need("preconditioner", self.preconditioner, PRECONDITIONERS)
         if self.preconditioner == "two_level" and self.laplacian != "brookshaw":
             raise ValueError("SceneConfig.preconditioner = 'two_level' needs laplacian = "
@@ -248,27 +146,12 @@ class SceneConfig:
             if self.lost_particles == "remove" and self.park is None:
                 raise ValueError("SceneConfig.lost_particles = 'remove' needs a parking "
                                  "lattice (SceneConfig.park)")
-        if self.laplacian == "projection" and self.wall_source != "full":
-            raise ValueError("SceneConfig.wall_source must be 'full' with laplacian="
-                             "'projection': D∘G implies its own divergence on every row "
-                             "(measured with 'normal': a still tank blows up at step 49)")
-        if self.laplacian == "projection" and self.divergence_form != "difference":
-            raise ValueError("SceneConfig.divergence_form must be 'difference' with "
-                             "laplacian='projection' (its adjoint pair)")
-        need("free_surface", self.free_surface, SURFACE_RULES)
-        if self.free_surface == "kernel" and self.laplacian != "projection":
-            raise ValueError("SceneConfig.free_surface = 'kernel' needs laplacian = "
-                             "'projection': with no Dirichlet row the Brookshaw operator (8) "
-                             "has the constant pressure as a null vector")
         need("dtype", self.dtype, ("float64", "float32"))
         if float(self.cg_rtol) == 0.0:
             object.__setattr__(self, "cg_rtol", 1e-6 if self.dtype == "float64" else 1e-4)
         for name in ("dr", "cg_rtol", "max_step_displacement", "skin"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"SceneConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        if not float(self.projection_stabilisation) >= 0:
-            raise ValueError("SceneConfig.projection_stabilisation must be >= 0, got "
-                             f"{self.projection_stabilisation!r}")
         if self.open_end_x is not None and self.park is None:
             raise ValueError("SceneConfig.park is required when open_end_x is set")
         if self.gate is not None:
@@ -299,6 +182,20 @@ class SceneConfig:
         return jnp.float64 if self.dtype == "float64" else jnp.float32
 
 
+def scene_config(dr: float, scheme=DEFAULT_SCHEME, **kwargs) -> SceneConfig:
+    """A `SceneConfig` whose keyword arguments may also name scheme stages, which override
+    the stages of `scheme` (a name or a `Scheme`): ``scene_config(0.01, shifting=False)``."""
+    stages = {k: kwargs.pop(k) for k in list(kwargs) if k in stage_names()}
+    fields = {f.name for f in dataclasses.fields(SceneConfig)}
+    unknown = sorted(set(kwargs) - fields)
+    if unknown:
+        raise ValueError(f"unknown SceneConfig key(s) {', '.join(unknown)}; allowed: "
+                         f"{', '.join(sorted(fields - {'dr', 'scheme'}))} and the scheme's "
+                         f"stages {', '.join(stage_names())}")
+    return SceneConfig(dr=dr, scheme=get_scheme(scheme, **stages), **kwargs)
+
+
+
 @dataclasses.dataclass(frozen=True)
 class StepInfo:
     """Per-step diagnostics returned by the scan (each field ``[n_steps]`` after a chunk)."""
@@ -311,29 +208,16 @@ class StepInfo:
     lost: jax.Array  # fluid particles removed this step because they left the box
     guarded: jax.Array  # fluid particles put back above the bed / inside the end walls
     rebuilt: jax.Array  # True where the jax-md list was rebuilt in this step (stage 0)
-    taken: jax.Array  # False for the no-op steps after the chunk reached its target time
+    taken: jax.Array  # False for no-op steps (past the target time) and rejected steps
+    rejected: jax.Array  # True where the step was rejected and Δt halved (adaptive rule)
 
 
 jax.tree_util.register_dataclass(
     StepInfo, data_fields=["dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "lost",
-                           "guarded", "rebuilt", "taken"], meta_fields=[])
+                           "guarded", "rebuilt", "taken", "rejected"], meta_fields=[])
 
 
-def surface_weight(rho_star, rho_ref, params: Params, rule: str):
-    """Weight s_i of the interior: 1 inside the fluid, 0 on the free surface (eq. 11).
-
-    hard: s = 1[ρ* ≥ β ρ0_i]. smooth: a C¹ smoothstep of x = (ρ* − β ρ0_i)/(ε ρ0_i) over
-    −1 ≤ x ≤ 1, exactly 1 in the bulk and exactly 0 well below the threshold, which tends to the
-    hard rule as ε → 0. With the hard rule d(loss)/dβ is zero almost everywhere. kernel: 1
-    everywhere (see `SceneConfig.free_surface`).
-    """
-    if rule == "kernel":  # no Dirichlet rows: the truncated support carries P = 0 outside
-        return jnp.ones_like(rho_star)
-    if rule == "hard":
-        return (rho_star >= params.beta * rho_ref).astype(rho_star.dtype)
-    x = (rho_star - params.beta * rho_ref) / (params.surface_width * rho_ref)
-    t = jnp.clip(0.5 * (x + 1.0), 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
+surface_weight = stages.surface_weight  # re-exported: the calibration's level reads it
 
 
 def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, solve=None,
@@ -365,6 +249,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
 
     def step(carry, params: Params, t_target):
         state, nbrs, code = carry
+        code_in = code
         # towards an output time, split the last two steps' worth evenly: no step shorter than
         # half the CFL step (the pressure of a projection carries the divergence left by the
         # previous step over Δt, so a sliver of a step would report an inflated pressure)
@@ -404,7 +289,6 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             moved = jnp.max(jnp.where(fluid, jnp.sum((x_star - x) ** 2, axis=1), 0.0))
             if gate is not None:  # the list covers the gate's motion too
                 moved = jnp.maximum(moved, lift * lift)
-            code = code | jnp.where(moved > step_limit**2, int(Code.STEP_TOO_LARGE), 0)
 
         with jax.named_scope("density_star"):
             if split:  # fluid rows: all neighbours; solid rows: fluid ones; solid pairs: static
@@ -436,20 +320,33 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         with jax.named_scope("surface"):
             unknown = (state.kind != Kind.DUMMY) & state.active
             rho_lat = K.lattice_density(params.h_over_dr, params.rho0)
-            s = surface_weight(rho_star, rho_lat, params, config.free_surface)
+            divr = None
+            if config.free_surface == "smooth_divr":
+                divr = jnp.concatenate([ops.position_divergence(
+                    t, m, jnp.where(solid, state.rho_ref, rho_star)) for t in tables])
+            s = stages.surface_weight(rho_star, rho_lat, params, config.free_surface, divr)
             # a wall particle with no fluid neighbour has an empty PPE row: always P = 0
             wet = jnp.concatenate([jnp.any(ops.gather(fluid, t.idx), axis=1)
                                    for t in tables]).astype(s.dtype)
             s = jnp.where(solid, wet if config.wall_unknowns == "wetted" else wet * s, s)
             s = jnp.where(unknown, s, 0.0)  # (11)
+            band = None
+            if config.source == "relaxed" or config.shifting:
+                band = jnp.where(fluid, stages.surface_band(tables, jnp.where(
+                    solid, 1.0, s)), 0.0)
 
         with jax.named_scope("ppe"):
             rho_op = jnp.where(solid, state.rho_ref, rho_star)
+            offset = None
+            if config.dummy_pressure == "hydrostatic":
+                offset = stages.dummy_offset(state, x_star, gvec, params.rho0, s)
             system, b, x0, scale = assemble_ppe(config, tables, state, u_star, rho_star, rho_op,
                                                 s, fluid, params, dt, m, eta, x_star,
-                                                solids if split else None)
+                                                solids if split else None, band, offset)
             q, info = solve(system, b, x0)
             pressure = system.expand(s * q) * scale  # dummies copy their wall particle
+            if offset is not None:
+                pressure = pressure + offset  # ... plus the hydrostatic offset
             if config.clamp_negative_pressure:
                 pressure = jnp.maximum(pressure, 0.0)
             code = code | jnp.where(info.converged, 0, int(Code.CG_NOT_CONVERGED))
@@ -469,23 +366,17 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
                                                       gate_speed * moving]))
                 x_new = x_new.at[gate].set(x_star[gate])
 
-        guarded = jnp.zeros((), jnp.int32)
-        if config.bed_guard is not None:
-            with jax.named_scope("bed_guard"):
-                x_new, u_new, guarded = _bed_guard(config.bed_guard, x_new, u_new, fluid, dr)
-
         if config.shifting:
             with jax.named_scope("shift"):
-                grad_c = full(ops.concentration_gradient(pf, m, rho_op, h, dr), n)
-                shift = -params.shift_coefficient * h * h * grad_c
-                surf = (s < 0.5)[:, None]
-                nrm = grad_c / jnp.sqrt(jnp.sum(grad_c**2, axis=1, keepdims=True) + 1e-30)
-                tangential = shift - jnp.sum(shift * nrm, axis=1, keepdims=True) * nrm
-                shift = jnp.where(surf, tangential, shift)
-                cap = 0.1 * dr
-                size = jnp.sqrt(jnp.sum(shift**2, axis=1, keepdims=True) + 1e-30)
-                shift = shift * jnp.minimum(1.0, cap / size)
-                x_new = jnp.where(fluid[:, None], x_new + shift, x_new)
+                d_x, d_u = stages.shift(pf, m, rho_op, u_new, band, params, h, dr, dt)
+                x_new = jnp.where(fluid[:, None], x_new + full(d_x, n), x_new)
+                u_new = jnp.where(fluid[:, None], u_new + full(d_u, n), u_new)
+
+        guarded = jnp.zeros((), jnp.int32)
+        if config.bed_guard and config.bed_polyline is not None:
+            with jax.named_scope("bed_guard"):
+                x_new, u_new, guarded = _bed_guard(config.bed_polyline, x_new, u_new, fluid,
+                                                   dr)
 
         active = state.active
         lo = jnp.asarray(spec.origin, x_new.dtype)
@@ -508,15 +399,14 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             live = fluid & active
             speed2 = jnp.where(live, jnp.sum(u_new * u_new, axis=1), 0.0)
             v_max = jnp.sqrt(jnp.max(speed2))
+            du = u_new - u
+            a_max = jnp.sqrt(jnp.max(jnp.where(live, jnp.sum(du * du, axis=1), 0.0))) / dt
             v_cfl = v_max if gate is None else jnp.maximum(v_max, gate_speed * moving)
-            dt_next = params.cfl * dr / jnp.maximum(v_cfl, params.u_ref)  # (10)
-            dt_next = jnp.minimum(dt_next, 0.25 * jnp.sqrt(h / params.g))  # body-force limit
-            if config.viscosity:
-                dt_next = jnp.minimum(dt_next, 0.125 * h * h * params.rho0 / jnp.maximum(
-                    params.mu, 1e-30))
-            if config.dt_max is not None:
-                dt_next = jnp.minimum(dt_next, config.dt_max)
-            dt_next = jax.lax.stop_gradient(dt_next)
+            dt_next = stages.next_time_step(config.time_step, params, dr, h, v_cfl, a_max,
+                                            config.viscosity, config.dt_max)
+            # the whole step's displacement (correction, shift, guard), not only the predictor
+            moved_all = jnp.max(jnp.where(live, jnp.sum((x_new - x) ** 2, axis=1), 0.0))
+            too_far = (moved_all > step_limit**2) | (moved > step_limit**2)
 
         with jax.named_scope("checks"):
             finite = (jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(u_new))
@@ -527,16 +417,31 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             if lost_rule == "stop":
                 code = code | jnp.where(jnp.any(outside), int(Code.LEFT_DOMAIN), 0)
             code = code | jnp.where(jnp.any(lost), int(Code.LOST_PARTICLES), 0)
+            reject = jnp.asarray(False)
+            if config.time_step == "adaptive":
+                # rejected: the state stays, Δt halves, and the step is taken again (a select,
+                # not a branch: the same cost under vmap, differentiable). Its own findings
+                # are void except table overflows (the chunk reruns those); a Δt already
+                # below 1e-3 of the floor's CFL step stops the run instead.
+                floor = 1e-3 * dr / params.u_ref
+                reject = too_far & finite & (dt > floor)
+                code = jnp.where(reject, code_in | (code & int(RECOVERABLE)), code)
+                code = code | jnp.where(too_far & ~reject, int(Code.STEP_TOO_LARGE), 0)
+            else:
+                code = code | jnp.where(too_far, int(Code.STEP_TOO_LARGE), 0)
 
         new = state.replace(
             position=x_new, velocity=u_new, pressure=pressure, density=rho_star,
             active=active, time=state.time + dt, dt=dt_next.astype(state.dt.dtype),
             step=state.step + 1,
         )
-        info_out = StepInfo(dt, info.iterations, info.residual, v_max,
+        if config.time_step == "adaptive":
+            halved = state.replace(dt=(0.5 * dt).astype(state.dt.dtype))
+            new = jax.tree_util.tree_map(lambda a, b: jnp.where(reject, a, b), halved, new)
+        info_out = StepInfo(jnp.where(reject, 0.0, dt), info.iterations, info.residual, v_max,
                             jnp.sum((s < 0.5) & fluid).astype(jnp.int32),
-                            jnp.sum(lost).astype(jnp.int32), guarded, rebuilt,
-                            jnp.asarray(True))
+                            jnp.where(reject, 0, jnp.sum(lost)).astype(jnp.int32),
+                            jnp.where(reject, 0, guarded), rebuilt, ~reject, reject)
         return (new, nbrs, code), info_out
 
     return step
@@ -614,32 +519,31 @@ def coarse_aggregates(config, state, position):
 
 
 def assemble_ppe(config, tables, state, u_star, rho_star, rho_op, s, fluid, params, dt, m, eta,
-                 x_star, solids=None):
+                 x_star, solids=None, band=None, offset=None):
     """The PPE (17)-(19) at the predicted positions `x_star`: ``(system, b, x0, scale)``.
 
     `tables`: the 2h pair table of all rows, or (with `solids`) those of the fluid rows and
     of the solid rows with their fluid neighbours. Solve ``system.matvec(q) = b`` (from
-    ``x0``); the pressure is ``system.expand(s * q) * scale``.
+    ``x0``); the pressure is ``system.expand(s * q) * scale`` (+ `offset`). `band`: the
+    surface band of `_stages.surface_band` (the "relaxed" source). `offset` ``[N]``: the
+    hydrostatic dummy pressures c of `_stages.dummy_offset` (Brookshaw only): with P = E q + c
+    the system is Eᵀ L E q = Eᵀ (b − L c), still symmetric positive definite (decisions.md D3).
     """
     solid = state.kind != Kind.FLUID
-    rhs = jnp.zeros_like(rho_star)
+    h = params.h_over_dr * config.dr
 
     def rows(fn, *args):  # fn on every table, stacked over the rows
         return jnp.concatenate([fn(t, *args) for t in tables])
 
-    if config.source in ("mixed", "divergence_free", "compression"):
+    div = None
+    if config.source != "density_invariant":
         # solid-solid pairs add nothing here: both velocities are zero
         div = rows(ops.divergence, m, u_star, rho_op, config.divergence_form)
         if config.wall_source == "normal":
             div = jnp.where(solid, rows(ops.normal_divergence, m, u_star, rho_op,
                                         state.normal), div)
-        rhs = rhs + div / dt
-    if config.source in ("mixed", "density_invariant", "compression"):
-        alpha = 1.0 if config.source == "density_invariant" else params.source_relaxation
-        drho = (state.rho_ref - rho_star) / (state.rho_ref * dt * dt)  # (19)
-        if config.source == "compression":
-            drho = jnp.minimum(drho, 0.0)  # compressed particles only
-        rhs = rhs + alpha * jnp.where(solid, 0.0, drho)  # solids: their support is partial
+    rhs = stages.ppe_source(config.source, div, rho_star, state.rho_ref, solid, dt, params, h,
+                            band)
     if config.laplacian == "brookshaw":
         a = [ops.laplacian_weights(t, m, rho_op, eta) for t in tables]  # (8)
         system = PPESystem(tables[0].idx, a[0], s, state.mirror)
@@ -671,6 +575,13 @@ def assemble_ppe(config, tables, state, u_star, rho_star, rho_op, s, fluid, para
         if uses_two_level(config, s.shape[0]):
             agg, n_agg, _ = coarse_aggregates(config, state, x_star)
             system = dataclasses.replace(system, agg=agg, n_agg=n_agg)
+        if offset is not None:  # L c from the unfolded tables and the static solid pairs
+            lc = jnp.concatenate([row_laplacian(w, t.idx, offset, t.own(offset))
+                                  for w, t in zip(a, tables)])
+            if solids is not None:
+                lc = lc + jax.ops.segment_sum(a_ss * (offset[solids.i] - offset[solids.j]),
+                                              solids.i, num_segments=lc.shape[0])
+            rhs = rhs + lc
         return system, -s * system.reduce(rhs), state.pressure, jnp.ones_like(rho_op)
     (pr,) = tables
     gm = m * pr.f[..., None] * pr.rij

@@ -24,25 +24,23 @@ def relative_error(computed, measured):
 
 
 def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, chunk_steps=128,
-                 tip=None, **config):
+                 **config):
     """Collapse of a column H = 2a on a dry flat bed against Martin & Moyce (1952).
 
-    The scheme, the physics and the front's definition are those of
-    ``cases/martin_moyce_1952.toml`` (its [solver], [physics] and ``outputs.front_tip``), so
-    the tests and the case run measure one configuration; `tip`, ``params`` and keyword
-    arguments of `SceneConfig` override them.
+    The scheme and the physics are those of ``cases/martin_moyce_1952.toml`` (its [scheme]
+    and [physics]) and the front is the one reading of every case (`_reading.front`), so the
+    tests and the case run measure one configuration; ``params`` and keyword arguments of
+    `scene_config` (scheme stages included) override them.
     Returns a dict with the computed front Z(T), the errors per series, and the run time.
     """
     from ._cases import load_case
 
     case = load_case("martin_moyce_1952")
     solver = dict(case["solver"])
-    if solver.pop("bed_guard"):
-        raise ValueError("martin_moyce: the case's solver.bed_guard is not supported here")
-    config = {**solver, **config}
+    stages = dict(case["scheme"])
+    config = {**solver, "scheme": stages.pop("name"), **stages, **config}
     if config.get("params") is None:
         config["params"] = case_params(case, 2 * a, config["dtype"])
-    tip = case["outputs"]["front_tip"] if tip is None else tip
     data = read_csv("martin_moyce_1952_surge_front.csv", required=("series", "T", "Z"))
     t_scale = math.sqrt(2 * case["physics"]["g"] / a)
     if T_end is None:
@@ -51,19 +49,19 @@ def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, c
     scene = column_collapse(a=a, dr=dr, tank_length=tank_over_a * a, **config)
     sim = scene.simulation(chunk_steps=chunk_steps)
     T_out = np.arange(0.1, T_end + 1e-9, 0.1)
-    Z, Z_lead = [], []
+    Z = []
     t0 = time.perf_counter()
+    h = float(scene.params.h_over_dr) * dr
     for T in T_out:
         s = sim.advance(float(T) / t_scale)
-        Z.append(front_position(s, dr, tip) / a)
-        Z_lead.append(front_position(s, dr) / a)
+        Z.append(front_position(s, dr, h) / a)
     wall = time.perf_counter() - t0
     T_c, Z_c = np.concatenate([[0.0], T_out]), np.concatenate([[1.0], Z])
-    out = dict(a=a, dr=dr, a_over_dr=a_over_dr, tip=tip, source=config["source"],
+    out = dict(a=a, dr=dr, a_over_dr=a_over_dr, scheme=scene.config.scheme.describe(),
                n_particles=scene.state.n,
                n_fluid=scene.geometry.n_fluid, steps=sim.steps, wall_s=wall,
                cg_mean=float(np.mean(sim.history["cg_iterations"])), T=T_c, Z=Z_c,
-               Z_lead=np.concatenate([[1.0], Z_lead]), series={})
+               series={})
     for name in np.unique(data["series"]):
         m = (data["series"] == name) & (data["T"] <= T_end + 1e-9)
         # the front cannot pass the tank's end wall: compare only while it is on the bed

@@ -99,7 +99,7 @@ def test_static_solid_pairs_give_the_same_operator():
 
 @pytest.mark.parametrize("static_solids", [False, True])
 def test_pair_tables_index_at_most_the_padding(static_solids):
-    """The Brookshaw mat-vec gathers its columns without bounds handling (`_row_laplacian`):
+    """The Brookshaw mat-vec gathers its columns without bounds handling (`row_laplacian`):
     every index of every pair table lies in [0, N], N being the padding."""
     sy = _capture("brookshaw", static_solids=static_solids, preconditioner="two_level")[2][
         "system"]
