@@ -43,6 +43,19 @@ def f(r, h):
     return sigma(h) / (h * h) * jnp.where(q < 1.0, inner, outer)
 
 
+def lattice_laplacian_sum(h_over_dr, eta_over_h, dr, m, rho, reach: int = 4):
+    """Σ_j a_ij of eq. (8) over a full square lattice of spacing dr around a particle, with
+    ρ_i = ρ_j = `rho` (any shape): what a particle with a complete support has, against which
+    the exterior of a free surface is measured (`_pressure.PPESystem.ext`)."""
+    k = jnp.arange(-reach, reach + 1, dtype=jnp.result_type(h_over_dr))
+    kx, ky = jnp.meshgrid(k, k)
+    r2 = ((kx**2 + ky**2) * dr * dr).ravel()
+    h = h_over_dr * dr
+    eta = eta_over_h * h
+    s = jnp.sum(-8.0 * m * r2 * f(safe_norm(r2), h) / (r2 + eta**2))
+    return s / (2.0 * rho) ** 2
+
+
 def lattice_density(h_over_dr, rho0, reach: int = 4):
     """Summation density ρ_i = Σ m W on a full square lattice of spacing dr with m = ρ0 dr².
 

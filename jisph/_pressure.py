@@ -75,6 +75,7 @@ class PPESystem:
     solid_idx: tuple = ()  # ([rows, Ks], ...) fluid neighbours of blocks of solid rows
     solid_a: tuple = ()
     solid_start: tuple = ()  # first row of each solid block
+    ext: Optional[jax.Array] = None  # [N] exterior weight of cut supports (P = 0 outside)
 
     def expand(self, q):
         """E q: dummies take the value of their wall particle."""
@@ -95,6 +96,8 @@ class PPESystem:
         y = self.expand(self.s * x)
         ly = jnp.concatenate([row_laplacian(a, idx, y, y[rows])
                               for rows, idx, a in self.blocks()])
+        if self.ext is not None:
+            ly = ly + self.ext * y
         return self.s * self.reduce(ly) + (1.0 - self.s**2) * x
 
     def diagonal(self):
@@ -103,7 +106,10 @@ class PPESystem:
         for rows, idx, a in self.blocks():
             other = gather(self.mirror, idx) != self.mirror[rows][:, None]
             own.append(jnp.sum(jnp.where(other, a, 0.0), axis=1))
-        d = self.reduce(jnp.concatenate(own))
+        d = jnp.concatenate(own)
+        if self.ext is not None:
+            d = d + self.ext
+        d = self.reduce(d)
         return self.s**2 * d + (1.0 - self.s**2)
 
     def coarse_matrix(self):
@@ -122,8 +128,12 @@ class PPESystem:
             flat += [(rr * n + rr).ravel(), (rr * n + ja).ravel()]
             vals += [(a * vi[:, None] ** 2).ravel(), (-a * vi[:, None] * vj).ravel()]
         own = (1.0 - self.s**2) * self.s**2
-        flat = jnp.concatenate(flat + [self.agg * n + self.agg])
-        vals = jnp.concatenate(vals + [own])
+        flat, vals = flat + [self.agg * n + self.agg], vals + [own]
+        if self.ext is not None:
+            flat.append(ia * n + ia)
+            vals.append(self.ext * v**2)
+        flat = jnp.concatenate(flat)
+        vals = jnp.concatenate(vals)
         ac = jax.ops.segment_sum(vals, flat, num_segments=n * n).reshape(n, n)
         d = jnp.diagonal(ac)
         empty = d <= 1e-12 * jnp.max(d)
@@ -132,7 +142,7 @@ class PPESystem:
 
 
 jax.tree_util.register_dataclass(
-    PPESystem, data_fields=["idx", "a", "s", "mirror", "agg", "solid_idx", "solid_a"],
+    PPESystem, data_fields=["idx", "a", "s", "mirror", "agg", "solid_idx", "solid_a", "ext"],
     meta_fields=["n_agg", "solid_start"])
 
 

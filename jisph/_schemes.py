@@ -12,11 +12,13 @@ Two schemes are registered:
 
   flood        the default for flood waves: a density-restoring source with a Δt-independent
                relaxation, compression only in the surface band (`_stages.ppe_source`);
+               the free surface carried by the operator, the cut part of each support held
+               at P = 0 (`PPESystem.ext`), with rule (11) smoothed on top for spray and
+               thin tips (β acts, differentiable);
                hydrostatic dummies (Adami et al. 2012) in a symmetric PPE
                (`_stages.dummy_offset`); wall rows with the normal divergence only;
                Fickian shifting at the strength of Skillen et al. (2013), tangential in the
                surface band, with the Taylor correction of the velocity (`_stages.shift`);
-               rule (11) combined with a ∇·r test, both smoothed (β acts, differentiable);
                an adaptive time step from velocity, acceleration and viscous limits, with a
                rejected and halved step past the list's reach (`_stages.next_time_step`).
   farmani2019  the paper as printed: source (19), Brookshaw operator (8), hard rule (11),
@@ -36,7 +38,7 @@ import dataclasses
 
 SOURCES = ("relaxed", "mixed", "density_invariant", "divergence_free", "compression")
 DIVERGENCE_FORMS = ("difference", "paper")
-SURFACE_RULES = ("hard", "smooth", "smooth_divr", "kernel")
+SURFACE_RULES = ("hard", "smooth", "exterior", "kernel")
 LAPLACIANS = ("projection", "brookshaw")
 WALL_SOURCES = ("full", "normal")
 WALL_UNKNOWNS = ("wetted", "density")
@@ -60,8 +62,9 @@ class Scheme:
       projection_stabilisation: ε ≥ 0 of the projection operator (+ ε ρ0³ L of eq. 8).
       divergence_form: "difference" or "paper" (eq. 7 as printed).
       free_surface: "hard" (eq. 11), "smooth" (eq. 11 with a C¹ ramp of width
-        Params.surface_width), "smooth_divr" (flood: "smooth" times a smoothed ∇·r test,
-        `_stages.surface_weight`), "kernel" (no detection; projection only).
+        Params.surface_width), "exterior" (flood; Brookshaw only: "smooth", and each fluid
+        row's cut support, the part of a full lattice's Σ a_ij it lacks, held at P = 0 as
+        a diagonal term: decisions.md D5), "kernel" (no detection; projection only).
       wall_unknowns: "wetted" (every wall particle with a fluid neighbour) or "density".
       wall_source: divergence source of the wall rows: "full" or "normal" (only the velocity
         differences along the wall normal: no numerical wall friction).
@@ -124,6 +127,9 @@ class Scheme:
         if proj and self.dummy_pressure != "copy":
             raise ValueError(f"scheme {self.name!r}: dummy_pressure = 'hydrostatic' needs "
                              "laplacian = 'brookshaw' (the offset enters the PPE as L c)")
+        if self.free_surface == "exterior" and proj:
+            raise ValueError(f"scheme {self.name!r}: free_surface = 'exterior' needs "
+                             "laplacian = 'brookshaw' (the projection operator has 'kernel')")
         if self.free_surface == "kernel" and not proj:
             raise ValueError(f"scheme {self.name!r}: free_surface = 'kernel' needs laplacian = "
                              "'projection': with no Dirichlet row the Brookshaw operator (8) "
@@ -151,7 +157,7 @@ def stage_names() -> tuple:
 
 SCHEMES = {
     "flood": Scheme(
-        name="flood", source="relaxed", free_surface="smooth_divr", wall_source="normal",
+        name="flood", source="relaxed", free_surface="exterior", wall_source="normal",
         dummy_pressure="hydrostatic", shifting=True, wall_guard=True, bed_guard=True,
         time_step="adaptive"),
     "farmani2019": Scheme(

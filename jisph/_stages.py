@@ -3,7 +3,7 @@
 Each is pure, takes arrays and `Params`, and is selected by a static string of the scheme at
 trace time; `_step.make_step` composes them in the order of its docstring.
 
-    surface_weight    free-surface rule (11), smoothed, optionally with a ∇·r test     (D5)
+    surface_weight    free-surface rule (11), hard or smoothed                          (D5)
     surface_band      particles within 2h of the free surface
     ppe_source        right-hand side of the PPE: (19), divergence-free, mixed, relaxed (D2)
     dummy_offset      hydrostatic dummy pressures, P_d − P_w = ρ0 (g − a_w)·(x_d − x_w)  (D3)
@@ -21,7 +21,8 @@ from ._state import Kind, Params
 
 # ∇·r of a complete kernel support is 2 in 2D; Lee et al. (2008) mark the free surface where it
 # falls below 1.5. The ramp is [DIVR_LO, DIVR_HI]: measured on the still tank (dr = 0.02) the
-# surface row sits at 1.1-1.3, the second row at 1.93-1.97, the bulk at 2.00 (decisions.md D5).
+# surface row sits at 1.42-1.57, the second row at 2.04-2.10, the bulk at 1.98-2.00. Used for
+# the surface band of the "exterior" and "kernel" rules, which detect no surface themselves.
 DIVR_LO, DIVR_HI = 1.4, 1.7
 
 
@@ -31,36 +32,37 @@ def smoothstep(x):
     return t * t * (3.0 - 2.0 * t)
 
 
-def surface_weight(rho_star, rho_ref, params: Params, rule: str, divr=None):
+def surface_weight(rho_star, rho_ref, params: Params, rule: str):
     """Weight s_i of the interior: 1 inside the fluid, 0 on the free surface (eq. 11).
 
-    hard: s = 1[ρ* ≥ β ρ0_i]. smooth: a C¹ smoothstep of x = (ρ* − β ρ0_i)/(ε ρ0_i) over
-    −1 ≤ x ≤ 1, exactly 1 in the bulk and exactly 0 well below the threshold; tends to the hard
-    rule as ε → 0 (with the hard rule d(loss)/dβ is zero almost everywhere). smooth_divr: the
-    smooth rule times a smoothed ∇·r test (`divr`, ``[N]``): a particle is interior only where
-    both its density and its support say so. The density test alone misses a surface particle
-    that sinks onto the row below (its ρ* then rises above β ρ0 and it flickers between
-    Dirichlet and unknown; Params.beta); ∇·r sees its support is cut whatever its density.
-    β acts through the first factor. kernel: 1 everywhere (`Scheme.free_surface`).
+    hard: s = 1[ρ* ≥ β ρ0_i]. smooth and exterior: a C¹ smoothstep of x = (ρ* − β ρ0_i)/(ε
+    ρ0_i) over −1 ≤ x ≤ 1, exactly 1 in the bulk and exactly 0 well below the threshold; it
+    tends to the hard rule as ε → 0 (with the hard rule d(loss)/dβ is zero almost everywhere).
+    With "exterior" the operator itself holds the cut part of every support at P = 0, so
+    rule (11) only needs to catch what has too little support for that (spray, the tip of a
+    thin film): the flood scheme's β = 0.7 lies below the 0.79 ρ0 of a flat surface row
+    (decisions.md D5). kernel: 1 everywhere (`Scheme.free_surface`).
     """
     if rule == "kernel":
         return jnp.ones_like(rho_star)
     if rule == "hard":
         return (rho_star >= params.beta * rho_ref).astype(rho_star.dtype)
     x = (rho_star - params.beta * rho_ref) / (params.surface_width * rho_ref)
-    s = smoothstep(0.5 * (x + 1.0))
-    if rule == "smooth_divr":
-        s = s * smoothstep((divr - DIVR_LO) / (DIVR_HI - DIVR_LO))
-    return s
+    return smoothstep(0.5 * (x + 1.0))
 
 
-def surface_band(tables, s):
-    """``[N]`` weight of being within 2h of a free-surface particle (max over the support of
-    1 − s_j, own entry included): 0 deep in the fluid, 1 on and next to the surface."""
+def divr_weight(divr):
+    """The smoothed ∇·r test: 0 where ∇·r ≤ DIVR_LO (a cut support), 1 from DIVR_HI."""
+    return smoothstep((divr - DIVR_LO) / (DIVR_HI - DIVR_LO))
+
+
+def surface_band(tables, surf):
+    """``[N]`` weight of being within 2h of a free-surface particle: the max of `surf` (1 on
+    the free surface, 0 inside) over the support, own entry included."""
     out = []
     for t in tables:
-        near = jnp.max(jnp.where(t.mask > 0, 1.0 - ops.gather(s, t.idx), 0.0), axis=1)
-        out.append(jnp.maximum(near, 1.0 - t.own(s)))
+        near = jnp.max(jnp.where(t.mask > 0, ops.gather(surf, t.idx), 0.0), axis=1)
+        out.append(jnp.maximum(near, t.own(surf)))
     return jnp.concatenate(out)
 
 

@@ -90,12 +90,10 @@ class Params:
 
     Attributes:
       beta: free-surface threshold β of eq. (11): ρ*_i < β (ρ0)_i marks a free-surface particle.
-        Default 0.96 (the paper's value is 0.94): measured on PySPH's dam break (7.6k fluid
-        particles), the surface row of the falling column sinks onto the row below (which
-        reaches ρ* = 1.07-1.09 ρ0) until its own ρ* is 0.937 ρ0, at the threshold; it then
-        flickers between Dirichlet and unknown, a reservoir-wide pressure mode of ±0.5 MPa
-        (50× hydrostatic) changes sign between steps and the run blows up at t = 0.42 s.
-        With 0.96 (and 0.97) it runs to the end without clamping negative pressures.
+        Default 0.7, the flood scheme's: its operator carries the free surface (the cut part of
+        each support at P = 0), and rule (11) catches only what has too little support for
+        that, below the 0.79 ρ0 of a flat surface row (decisions.md D5). The paper's 0.94
+        belongs with the "farmani2019" scheme (set it with the scheme).
       mu: dynamic viscosity μ (Pa·s) of eqs. (2), (9).
       rho0: reference density of the fluid (kg/m³).
       g: gravitational acceleration (m/s², acting along −y).
@@ -131,7 +129,7 @@ class Params:
     def create(
         cls,
         *,
-        beta=0.96,
+        beta=0.7,
         mu=1.0e-3,
         rho0=1000.0,
         g=9.81,

@@ -321,10 +321,11 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             unknown = (state.kind != Kind.DUMMY) & state.active
             rho_lat = K.lattice_density(params.h_over_dr, params.rho0)
             divr = None
-            if config.free_surface == "smooth_divr":
+            cut_rule = config.free_surface in ("kernel", "exterior")
+            if cut_rule and (config.source == "relaxed" or config.shifting):
                 divr = jnp.concatenate([ops.position_divergence(
                     t, m, jnp.where(solid, state.rho_ref, rho_star)) for t in tables])
-            s = stages.surface_weight(rho_star, rho_lat, params, config.free_surface, divr)
+            s = stages.surface_weight(rho_star, rho_lat, params, config.free_surface)
             # a wall particle with no fluid neighbour has an empty PPE row: always P = 0
             wet = jnp.concatenate([jnp.any(ops.gather(fluid, t.idx), axis=1)
                                    for t in tables]).astype(s.dtype)
@@ -332,8 +333,10 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             s = jnp.where(unknown, s, 0.0)  # (11)
             band = None
             if config.source == "relaxed" or config.shifting:
+                # where the support is cut: 1 − s, or (no detection) the ∇·r test alone
+                surf = 1.0 - stages.divr_weight(divr) if cut_rule else 1.0 - s
                 band = jnp.where(fluid, stages.surface_band(tables, jnp.where(
-                    solid, 1.0, s)), 0.0)
+                    fluid, surf, 0.0)), 0.0)
 
         with jax.named_scope("ppe"):
             rho_op = jnp.where(solid, state.rho_ref, rho_star)
@@ -547,6 +550,12 @@ def assemble_ppe(config, tables, state, u_star, rho_star, rho_op, s, fluid, para
     if config.laplacian == "brookshaw":
         a = [ops.laplacian_weights(t, m, rho_op, eta) for t in tables]  # (8)
         system = PPESystem(tables[0].idx, a[0], s, state.mirror)
+        if config.free_surface == "exterior":  # the cut part of a fluid row's support: P = 0
+            full_sum = K.lattice_laplacian_sum(params.h_over_dr, params.eta_over_h, config.dr,
+                                               m, rho_op)
+            present = jnp.concatenate([jnp.sum(w, axis=1) for w in a])
+            ext = jnp.where(fluid, jnp.maximum(full_sum - present, 0.0), 0.0)
+            system = dataclasses.replace(system, ext=ext)
         if solids is not None:
             # the static solid-solid part, folded onto the wall particles: extra columns of
             # the wall line's block (weights from Params each step, pairs found once)
