@@ -40,8 +40,8 @@ def test_run_writes_every_output(tmp_path):
     summary = json.loads((out / "run.json").read_text())
     assert summary["stopped"] is None and summary["steps"] > 0
     assert summary["comparisons"][0]["n"] > 0
-    # the front's definition is in the gauges' header (the case's outputs.front_tip = 0.02)
-    assert "particle at which 0.02 of the water is reached" in (out / "gauges.csv").read_text()
+    # the front's definition is in the gauges' header (the one reading, decisions.md D7)
+    assert "kernel sum of the fluid reaches 0.5" in (out / "gauges.csv").read_text()
     for png in out.glob("*.png"):
         assert png.stat().st_size > 5000  # a real image, drawn without a display
     # an existing non-empty directory is not overwritten without --force

@@ -1,5 +1,6 @@
-"""Water level from particles: a flat surface within dr/2, a sloped one, a dry bed and a dry
-hump (level = bed there), and `Result.level(x, t)` interpolation."""
+"""The one reading of level and front (`_reading`, decisions.md D7): a flat surface to 0.01 dr,
+a sloped one, a dry bed and a dry hump (level = bed there), spray ignored, and
+`Result.level(x, t)` interpolation."""
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ def _level(state, x, dr, bed=None):
 def test_flat_surface(tank):
     x = np.linspace(0.05, 0.95, 19)
     lv = _level(tank.state, x, tank.config.dr)
-    assert np.all(np.abs(lv - 0.5) <= tank.config.dr / 2)
+    assert np.all(np.abs(lv - 0.5) <= 0.01 * tank.config.dr)
 
 
 def test_sloped_surface_and_dry_bed():
@@ -101,19 +102,30 @@ def test_bore_analysis_splits_a_wet_bed_error_at_the_bore():
     assert b["floor_rel_all"] == pytest.approx(0.05)
 
 
-def test_front_holds_the_tip_share_of_the_water():
-    """`front_x`: the leading particle with tip = 0; with tip > 0 the downstream edge of the
-    particle at which that share of all the water is reached, counting from the leading one,
-    so a lone particle ahead moves the tip = 0 front only."""
-    from jisph._scenes import front_x
+def test_front_reads_the_edge_of_the_water_and_ignores_lone_droplets():
+    """`_reading.front`: on a lattice block the edge of its cells (x1) to 0.01 dr at two
+    resolutions; a lone droplet ahead and a pair of touching ones (kernel sums 0.32 and 0.49,
+    below 0.5) do not move it; no water: nan (decisions.md D7)."""
+    from jisph import _reading
 
-    dr = 0.01
-    x = np.arange(200) * dr                       # 200 particles, the leading one at 1.99 m
-    assert front_x(x, dr, 200) == pytest.approx(1.99 + dr / 2)
-    assert front_x(x, dr, 200, tip=0.01) == pytest.approx(1.98 + dr / 2)   # 2 of 200
-    assert front_x(x, dr, 400, tip=0.01) == pytest.approx(1.96 + dr / 2)   # 4 of 400 in all
-    lone = np.append(x, 3.0)
-    assert front_x(lone, dr, 201) == pytest.approx(3.0 + dr / 2)
-    assert front_x(lone, dr, 201, tip=0.01) == pytest.approx(1.99 + dr / 2)
-    assert np.isnan(front_x(np.array([]), dr, 200))
-    assert front_x(x[:1], dr, 200, tip=0.2) == pytest.approx(dr / 2)  # fewer left than the tip
+    for dr in (0.01, 0.005):
+        h = 1.2 * dr
+        block = geo.lattice_block(0.0, 1.0, 0.0, 0.2, dr)
+        assert _reading.front(block, dr, h) == pytest.approx(1.0, abs=0.01 * dr)
+        lone = np.vstack([block, [[1.5, 0.05]], [[2.0, 0.05], [2.0 + dr, 0.05]]])
+        assert _reading.front(lone, dr, h) == pytest.approx(1.0, abs=0.01 * dr)
+    assert np.isnan(_reading.front(np.zeros((0, 2)), 0.01, 0.012))
+
+
+def test_level_reads_the_surface_of_a_lattice_and_ignores_spray():
+    """On a lattice block the level is its top (top row + dr/2) to 0.01 dr; lone droplets and
+    a touching pair above it are not water; a dry station reads the bed."""
+    from jisph import _reading
+
+    dr, h = 0.01, 0.012
+    block = geo.lattice_block(0.0, 1.0, 0.0, 0.2, dr)
+    x = np.array([0.2, 0.5, 0.8])
+    np.testing.assert_allclose(_reading.level(block, x, dr, 0.0, h), 0.2, atol=0.01 * dr)
+    spray = np.vstack([block, [[0.5, 0.3]], [[0.2, 0.35], [0.2 + dr, 0.35]]])
+    np.testing.assert_allclose(_reading.level(spray, x, dr, 0.0, h), 0.2, atol=0.01 * dr)
+    assert _reading.level(block, [1.5], dr, 0.07, h)[0] == 0.07

@@ -38,6 +38,9 @@ def _capture(laplacian, dr=0.005, static_solids=False, **config):
     """Run a small dam break a few steps, then capture the PPE of the next step (with the
     solid-solid pairs in the per-step table, or found once: `_neighbors.SolidPairs`). Shared
     between the tests of this module that ask for the same configuration (read only)."""
+    if laplacian == "projection":  # the stages D∘G admits (the flood scheme's are Brookshaw's)
+        config = {"dummy_pressure": "copy", "wall_source": "full", "free_surface": "smooth",
+                  **config}
     key = (laplacian, dr, static_solids, tuple(sorted(config.items())))
     if key not in _CAPTURED:
         scene = jisph.column_collapse(a=0.05, dr=dr, tank_length=0.2, laplacian=laplacian,
@@ -241,9 +244,11 @@ def test_too_few_aggregates_merge_but_still_solve(two_level):
 def test_two_level_needs_brookshaw_and_auto_picks_by_size():
     from jisph._step import AUTO_TWO_LEVEL_MIN, uses_two_level
 
+    projection = dict(laplacian="projection", dummy_pressure="copy", free_surface="kernel",
+                      wall_source="full")
     with pytest.raises(ValueError, match="two_level.*brookshaw"):
-        jisph.SceneConfig(dr=0.01, laplacian="projection", preconditioner="two_level")
-    auto, proj = jisph.SceneConfig(dr=0.01), jisph.SceneConfig(dr=0.01, laplacian="projection")
+        jisph.scene_config(0.01, preconditioner="two_level", **projection)
+    auto, proj = jisph.SceneConfig(dr=0.01), jisph.scene_config(0.01, **projection)
     assert auto.preconditioner == "auto"
     assert uses_two_level(auto, AUTO_TWO_LEVEL_MIN) and not uses_two_level(auto, 2000)
     assert not uses_two_level(proj, 10 ** 6)
@@ -281,7 +286,8 @@ def test_compression_source_is_the_density_term_of_compressed_particles_only():
     sim.advance(0.02)
     b = {}
     for source in ("divergence_free", "mixed", "compression"):
-        config = dataclasses.replace(scene.config, source=source)
+        config = dataclasses.replace(scene.config,
+                                     scheme=scene.config.scheme.replace(source=source))
         b[source] = np.asarray(_record_ppe(config, scene.spec, sim)["b"])
     fluid = np.asarray(scene.state.kind) == int(jisph.Kind.FLUID)
     d_mixed = (b["mixed"] - b["divergence_free"])[fluid]

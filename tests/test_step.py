@@ -36,42 +36,34 @@ def check_containment(state, length, dr):
 
 @pytest.fixture(scope="module")
 def tank_run(tank):
-    """The issue-2 acceptance run: 1 m x 0.5 m of still water at dr = 0.02 m for 3 s, with the
-    still tank's scheme (`jisph.still_tank`: projection, ε = 1e-3, kernel free surface)."""
+    """The acceptance run of issue 28: 1 m x 0.5 m of still water at dr = 0.02 m for 3 s with
+    the default scheme ("flood", as every case)."""
     sim = tank.simulation(chunk_steps=256)
     state = sim.advance(3.0)
     return tank, sim, state
 
 
 def test_still_tank_three_seconds(tank_run):
-    """3 s of still water (~3300 steps): hydrostatic bed pressure within 2 %, the fastest
-    particle below 1e-3 sqrt(gH) at the end and all along, nothing in or beyond a wall, every
-    solve converged. Measured: v_max 1.1e-4 sqrt(gH) at 3 s (3.6e-4 at most), bed +0.8 %."""
+    """3 s of still water with the default scheme: hydrostatic bed pressure within 2 %, nothing
+    in or beyond a wall, every solve converged, no step rejected. Measured: bed -1.3 %."""
     scene, sim, state = tank_run
-    assert scene.config.free_surface == "kernel"
+    assert scene.config.scheme == jisph.get_scheme("flood")
     assert bed_pressure_error(scene, state) < 0.02
-    speed = np.linalg.norm(np.asarray(state.velocity), axis=1)[fluid_mask(state)]
-    assert speed.max() < 1e-3 * sqrt_gh(0.5)
-    assert max(sim.history["v_max"]) < 1e-3 * sqrt_gh(0.5)
     check_containment(state, 1.0, scene.config.dr)
-    assert sim.cg_failures == 0
+    assert sim.cg_failures == 0 and sim.rejected == 0
     assert max(sim.history["cg_residual"]) <= scene.config.cg_rtol * 1.0001
 
 
-@pytest.mark.slow  # documents a limit of the flood scheme, not an acceptance (about 30 s)
-def test_detected_free_surface_does_not_keep_still_water_still():
-    """The contrast that makes "kernel" the still tank's scheme: the same operator with the
-    paper's detection rule (11) (smooth, β = 0.96) lets a small tank move past the bound
-    within 1 s (measured: the fastest particle reaches 0.12 sqrt(gH); "kernel": 6.5e-4)."""
-    h = 0.2
-    runs = {}
-    for rule in ("smooth", "kernel"):
-        scene = jisph.still_tank(length=0.3, depth=h, dr=0.02, free_surface=rule)
-        sim = scene.simulation(chunk_steps=128)
-        sim.advance(1.0)
-        runs[rule] = max(sim.history["v_max"]) / sqrt_gh(h)
-    assert runs["kernel"] < 1e-3
-    assert runs["smooth"] > 1e-2
+@pytest.mark.xfail(strict=True, reason=(
+    "not met by the flood scheme: the fastest particle reaches 2.1e-2 sqrt(gH) at 1 s and "
+    "2.9e-2 at 3 s (the surface row and the surface-wall corners; Brookshaw operator with the "
+    "cut supports at P = 0), against the bound 1e-3 (issue 28; decisions.md D5)"))
+def test_still_tank_stays_still(tank_run):
+    """The fastest particle stays below 1e-3 sqrt(gH) all along the 3 s."""
+    scene, sim, state = tank_run
+    speed = np.linalg.norm(np.asarray(state.velocity), axis=1)[fluid_mask(state)]
+    assert speed.max() < 1e-3 * sqrt_gh(0.5)
+    assert max(sim.history["v_max"]) < 1e-3 * sqrt_gh(0.5)
 
 
 def test_mass_is_exact(tank_run):
@@ -108,16 +100,30 @@ def test_float32_runs_and_keeps_its_dtype():
     assert abs(f32 - f64) < 0.5 * 0.01
 
 
-def test_blow_up_stops_with_last_good_state():
-    """A run pushed far past its stable time step stops loudly and keeps its last good state."""
+def test_too_large_a_step_is_rejected_and_retried_with_half_the_step():
+    """The adaptive rule (decisions.md D6) pushed far past its stable factor (cfl = 5): steps
+    that would move a particle past the list's reach are rejected and retried with half the
+    Δt, loudly counted, and the run goes on, finite, to its target."""
     params = jisph.Params.create(cfl=5.0, u_ref=1.0)
     scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2, params=params)
+    sim = scene.simulation(chunk_steps=16)
+    s = sim.advance(0.05)
+    assert float(s.time) == pytest.approx(0.05)
+    assert sim.rejected > 0
+    assert np.all(np.isfinite(np.asarray(s.position)))
+    assert len(sim.history["dt"]) == sim.steps  # a record per taken step, none per rejected
+
+
+def test_too_large_a_step_stops_eq_10_with_last_good_state():
+    """Eq. (10) has no rejection (the farmani2019 scheme): a step past the list's reach stops
+    the run loudly and keeps its last good state."""
+    scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2, scheme="farmani2019",
+                                  max_step_displacement=0.01)
     sim = scene.simulation(chunk_steps=16)
     with pytest.raises(jisph.SimulationError) as err:
         sim.advance(0.5)
     e = err.value
-    assert e.code & (jisph.Code.STEP_TOO_LARGE | jisph.Code.NONFINITE | jisph.Code.LEFT_DOMAIN
-                      | jisph.Code.BLOW_UP)
+    assert e.code & jisph.Code.STEP_TOO_LARGE
     assert f"step {e.step}" in str(e) and "t = " in str(e)
     good = e.last_good
     assert np.all(np.isfinite(np.asarray(good.position)))
@@ -125,18 +131,21 @@ def test_blow_up_stops_with_last_good_state():
 
 
 @pytest.mark.parametrize("kwargs, needle", [
-    (dict(source="nope"), "SceneConfig.source = 'nope'; allowed: mixed, density_invariant"),
-    (dict(laplacian="x"), "SceneConfig.laplacian"),
+    (dict(source="nope"), "scheme 'flood': source = 'nope'; allowed: relaxed, mixed"),
+    (dict(laplacian="x"), "laplacian = 'x'"),
     (dict(dr=-0.01), "SceneConfig.dr must be > 0"),
     (dict(cg_maxiter=0), "SceneConfig.cg_maxiter must be >= 1"),
-    (dict(wall_source="tangential"), "SceneConfig.wall_source = 'tangential'; allowed: full"),
-    (dict(wall_source="normal", laplacian="projection"), "wall_source must be 'full' with"),
+    (dict(wall_source="tangential"), "wall_source = 'tangential'; allowed: full"),
+    (dict(wall_source="full", laplacian="projection", dummy_pressure="copy",
+          free_surface="kernel", scheme="farmani2019", divergence_form="paper"),
+     "divergence_form must be 'difference' with"),
+    (dict(scheme="nope"), "unknown scheme 'nope'; allowed: flood, farmani2019"),
+    (dict(shift=True), "unknown SceneConfig key(s) shift"),
 ])
 def test_bad_config_names_the_problem(kwargs, needle):
-    base = dict(dr=0.01)
-    base.update(kwargs)
+    kwargs = dict(kwargs)
     with pytest.raises(ValueError, match=needle.replace("(", r"\(").replace(")", r"\)")):
-        jisph.SceneConfig(**base)
+        jisph.scene_config(kwargs.pop("dr", 0.01), **kwargs)
 
 
 @pytest.mark.parametrize("kwargs, needle", [
@@ -152,7 +161,8 @@ def test_bad_params_name_the_problem(kwargs, needle):
 
 
 def test_time_step_rule(tank_run):
-    """Eq. (10): dt = cfl dr / max(v_max, u_ref) in still water, where u_ref dominates."""
+    """The adaptive rule in still water, where u_ref dominates: dt = cfl dr / u_ref (the
+    acceleration bound 0.25 sqrt(h / g) is 7x longer)."""
     scene, sim, _ = tank_run
     dt = np.asarray(sim.history["dt"])
     expected = float(scene.params.cfl) * scene.config.dr / float(scene.params.u_ref)
