@@ -67,8 +67,8 @@ Three layers, each usable on its own:
 
    and the reported misfit is its root, the RMS level error in m. It is minimised over
    unconstrained variables θ: a parameter with bounds (lo, hi) is lo + (hi − lo)·sigmoid(θ)
-   (β: (0.8, 0.99), the paper's range), one with (lo, ∞) is lo + exp(θ) (μ: (0, ∞), so
-   μ = exp(θ) > 0). Optimisers: an optax loop (default `optax.adam`, reverse-mode gradient
+   (β: (0.5, 0.99), the flood scheme's 0.7 and the paper's range 0.8-0.99), one with (lo, ∞)
+   is lo + exp(θ) (μ: (0, ∞), so μ = exp(θ) > 0). Optimisers: an optax loop (default `optax.adam`, reverse-mode gradient
    through the checkpointed rollout), or ``optimizer="gauss-newton"``: Levenberg-Marquardt
    on the residuals with a forward-mode Jacobian (one tangent per parameter; memory does not
    grow with the number of steps). With two parameters the latter needs far fewer rollouts
@@ -116,7 +116,7 @@ from ._validate import overturned  # noqa: F401  (public here too)
 from ._step import SceneConfig, initial_state, make_step, surface_weight
 
 CHECKPOINTS = ("none", "step", "sqrt")
-DEFAULT_BOUNDS = {"beta": (0.8, 0.99), "mu": (0.0, math.inf)}
+DEFAULT_BOUNDS = {"beta": (0.5, 0.99), "mu": (0.0, math.inf)}
 _STOP = int(RECOVERABLE | FATAL)
 
 
@@ -916,7 +916,7 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
       optimizer: an optax GradientTransformation (default ``optax.adam(learning_rate)``),
         acting on the unconstrained θ of the module docstring.
       steps: optimizer updates (the loop evaluates steps + 1 iterates).
-      bounds: ``{name: (lo, hi)}`` overriding `DEFAULT_BOUNDS` (β ∈ (0.8, 0.99), μ > 0);
+      bounds: ``{name: (lo, hi)}`` overriding `DEFAULT_BOUNDS` (β ∈ (0.5, 0.99), μ > 0);
         other parameters default to (−inf, inf).
       checkpoint: rollout checkpointing policy ("none", "step", "sqrt").
       weights: optional per-point weights w_p of the loss.

@@ -213,7 +213,7 @@ def test_adam_loop_reports_history(twin):
     assert res.grad_history["mu"][0] == pytest.approx(_evaluate(twin, "none")[1]["mu"],
                                                       rel=1e-10)
     assert res.loss_history[-1] < res.loss_history[0]  # Adam moved downhill
-    assert 0.8 < res.values["beta"] < 0.99 and res.values["mu"] > 0
+    assert 0.5 < res.values["beta"] < 0.99 and res.values["mu"] > 0
 
 
 # -- the tutorial notebook --------------------------------------------------------------------

@@ -115,7 +115,7 @@ def test_every_case_runs_a_few_steps(built):
     ({"scheme.laplacian": "magic"}, "laplacian = 'magic'; allowed: projection, brookshaw"),
     ({"scheme.name": "nope"}, "unknown scheme 'nope'; allowed: flood, farmani2019"),
     ({"scheme.shifting": 1}, "scheme.shifting = 1: expected true/false"),
-    ({"scheme.laplacian": "projection"}, "dummy_pressure = 'hydrostatic' needs laplacian"),
+    ({"scheme.laplacian": "projection"}, "wall_source must be 'full' with laplacian='projection'"),
     ({"geometry.walls": "stairs"}, "geometry.walls = 'stairs'; allowed: 'fitted' or 'lattice'"),
     ({"outputs.front_tip": 0.02}, "override 'outputs.front_tip': no such key"),
     ({"outputs.probes": [[0.5]]}, r"outputs.probes\[0\] = \[0.5\]; allowed: a point \[x, y\]"),

@@ -215,7 +215,7 @@ def test_calibrate_writes_its_fit(calibrated):
     s = json.loads((out / "calibration.json").read_text())
     assert s["parameters"] == ["beta", "mu"] and s["points"] > 20
     assert s["misfit_after_m"] <= s["misfit_before_m"]
-    assert 0.8 < s["calibrated"]["beta"] < 0.99 and s["calibrated"]["mu"] > 0
+    assert 0.5 < s["calibrated"]["beta"] < 0.99 and s["calibrated"]["mu"] > 0
     assert (out / "calibration.csv").read_text().count("\n") > s["points"]
 
 
