@@ -240,8 +240,8 @@ def bed_elevation(polyline, x):
 
 def _guard_polyline(case, bed):
     """`SceneConfig.bed_polyline` of a channel: its bed surface between the end walls (a
-    function of x), the back-wall face and the end-wall face (None for an open end); None
-    where the bed is not a function of x (a rectangular obstacle's vertical faces)."""
+    function of x), the back-wall face and the end-wall face (None for an open end); where the
+    bed is not a function of x (a rectangular obstacle's vertical faces), the floor y = 0."""
     from ._cases import CaseError
 
     g = case["geometry"]
@@ -250,7 +250,9 @@ def _guard_polyline(case, bed):
     pts.append((g["x_end"], float(bed_elevation(bed, np.array([g["x_end"] - 1e-12]))[0])))
     xs = [p[0] for p in pts]
     if any(b <= a for a, b in zip(xs, xs[1:])):
-        return None  # a rectangular obstacle: no polyline, the bed guard does not run
+        # a rectangular obstacle (vertical faces): the guard keeps the floor and the end walls
+        # and leaves the obstacle to the wall guard
+        xs, pts = [g["x_start"], g["x_end"]], [(g["x_start"], 0.0), (g["x_end"], 0.0)]
     return (tuple(xs), tuple(p[1] for p in pts), float(g["x_start"]),
             float(g["x_end"]) if g["closed_end"] else None)
 

@@ -333,8 +333,11 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             s = jnp.where(unknown, s, 0.0)  # (11)
             band = None
             if config.source == "relaxed" or config.shifting:
-                # where the support is cut: 1 − s, or (no detection) the ∇·r test alone
-                surf = 1.0 - stages.divr_weight(divr) if cut_rule else 1.0 - s
+                # where the support is cut: 1 − s, and with the cut-support rules (which do
+                # not detect a surface row) the ∇·r test too
+                surf = 1.0 - s
+                if cut_rule:
+                    surf = jnp.maximum(surf, 1.0 - stages.divr_weight(divr))
                 band = jnp.where(fluid, stages.surface_band(tables, jnp.where(
                     fluid, surf, 0.0)), 0.0)
 
