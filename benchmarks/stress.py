@@ -130,17 +130,19 @@ def collapse(t_end=0.3, a_over_dr=10, cfl=0.1, dtype="float64", **config):
     out = _diagnose(scene, sim, (-0.5 * dr, tank + 0.5 * dr, -0.5 * dr))  # the wall lines
     out.update(cfl=cfl, dtype=dtype, a_over_dr=a_over_dr, config=config,
                wall_s=time.perf_counter() - t0, stopped=stop,
-               front_over_a=front_position(sim.state, dr) / a,
+               front_over_a=front_position(sim.state, dr) / a, rejected=sim.rejected,
                last_good_state_finite=out["finite"])
     return out
 
 
 # the still tank's scheme (`jisph.still_tank`), spelled out so the rows do not follow its defaults
-KERNEL = {"laplacian": "projection", "free_surface": "kernel", "projection_stabilisation": 1e-3}
+KERNEL = {"laplacian": "projection", "free_surface": "kernel", "projection_stabilisation": 1e-3,
+          "dummy_pressure": "copy", "wall_source": "full"}
 
 OPTIONS = {
     "brookshaw (default)": {},
-    "projection": {"laplacian": "projection", "free_surface": "smooth"},
+    "projection": {"laplacian": "projection", "free_surface": "smooth",
+                   "dummy_pressure": "copy", "wall_source": "full"},
     "mixed source": {"source": "mixed"},
     "hard surface rule": {"free_surface": "hard"},
 }

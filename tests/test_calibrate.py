@@ -96,7 +96,8 @@ def test_hard_rule_refuses_beta():
 def test_kernel_surface_refuses_beta():
     """β has no effect without free-surface detection: refused, not a silent zero gradient."""
     scene = jisph.column_collapse(a=A, dr=DR, tank_length=4 * A, laplacian="projection",
-                                  free_surface="kernel")
+                                  free_surface="kernel", dummy_pressure="copy",
+                                  wall_source="full")
     with pytest.raises(ValueError, match="beta has no effect"):
         C.Objective(scene, ([0.05], [0.1], [0.05]), parameters=("beta", "mu"))
 

@@ -134,12 +134,13 @@ def test_sharded_ensemble_over_two_devices_matches_single_runs(references, tmp_p
 
 
 def test_failing_member_is_reported_and_others_are_unaffected(references):
-    """cfl = 5 makes member 1 move too far in one step (STEP_TOO_LARGE at step 4); the three
-    others finish exactly as their separate runs."""
+    """u_ref = 0.01 m/s makes member 1 exceed its blow-up speed (20 u_ref) within a few steps
+    (the adaptive rule rescues a too large cfl by rejected steps, so that no longer fails);
+    the three others finish exactly as their separate runs."""
     sc = scene()
     u_ref = float(sc.params.u_ref)
     members = [jisph.Params.create(beta=BETAS[0], u_ref=u_ref),
-               jisph.Params.create(beta=BETAS[1], cfl=5.0, u_ref=u_ref),
+               jisph.Params.create(beta=BETAS[1], u_ref=0.01),
                jisph.Params.create(beta=BETAS[2], u_ref=u_ref),
                jisph.Params.create(beta=BETAS[3], u_ref=u_ref)]
     ens = Ensemble(sc, members, chunk_steps=CHUNK, devices=[jax.devices()[0]])
@@ -150,7 +151,7 @@ def test_failing_member_is_reported_and_others_are_unaffected(references):
     err = res.errors[1]
     assert isinstance(err, jisph.SimulationError)
     assert err.code & (jisph.Code.STEP_TOO_LARGE | jisph.Code.BLOW_UP | jisph.Code.NONFINITE)
-    assert "member 1" in str(err) and "cfl = 5" in str(err) and f"step {err.step}" in str(err)
+    assert "member 1" in str(err) and "u_ref = 0.01" in str(err) and f"step {err.step}" in str(err)
     assert np.all(np.isfinite(np.asarray(err.last_good.position)))
     assert int(res.states.step[1]) == err.step and float(res.states.time[1]) < T_END
     assert any("member 1" in str(w.message) for w in caught)

@@ -150,7 +150,7 @@ def test_gate_gives_the_same_trajectory_with_and_without_static_solid_pairs(scen
     out = []
     for sc in (scene, off):
         sim = sc.simulation(chunk_steps=32)
-        state = sim.advance(0.03)
+        state = sim.advance(0.06)
         out.append((sim.steps, np.asarray(state.position), np.asarray(state.pressure)))
     (n0, x0, p0), (n1, x1, p1) = out
     assert n0 == n1 > 20

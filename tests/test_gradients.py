@@ -1,5 +1,6 @@
-"""Reverse-mode gradients through 50 scanned steps (smooth surface rule, CG by implicit
-differentiation via custom_linear_solve) against central finite differences in float64."""
+"""Reverse-mode gradients through 50 scanned steps of the default scheme (smooth surface rule,
+CG by implicit differentiation via custom_linear_solve) against central finite differences in
+float64."""
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +12,13 @@ from jisph._simulate import make_chunk
 
 @pytest.fixture(scope="module")
 def rollout():
-    scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2)
+    # a fixed Δt (dt_max below every bound of the adaptive rule), as the calibration rollouts
+    # run: the rule's Δt is not differentiated (`_stages.next_time_step`), so with it adaptive
+    # a central difference would also see the step sizes move with β (measured: −0.0149
+    # against the gradient's −0.0182 at the adaptive Δt)
+    u_ref = (9.81 * 0.1) ** 0.5
+    scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2,
+                                  dt_max=0.5 * 0.2 * 0.01 / u_ref)
     sim = scene.simulation(chunk_steps=8)
     sim.advance(0.02)  # a moving free surface first
     st0, nb0, p0 = sim.state, sim.nbrs, sim.params

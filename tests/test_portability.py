@@ -56,7 +56,8 @@ OPTIONS = {
     "defaults": {},
     "every option": dict(laplacian="projection", projection_stabilisation=0.05,
                          free_surface="hard", wall_unknowns="density", shifting=True,
-                         clamp_negative_pressure=True, source="mixed"),
+                         clamp_negative_pressure=True, source="mixed",
+                         dummy_pressure="copy", wall_source="full"),
 }
 
 

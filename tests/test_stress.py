@@ -54,14 +54,13 @@ def test_float32_follows_float64():
     assert r["front_difference_over_a"] < 1e-3
 
 
-def test_too_large_a_step_stops_loudly_with_the_last_good_state():
-    """CFL 0.3 lets the front move more than the neighbour guard (0.25 dr) in one step: the
-    run stops naming the step, the time and the cause, and keeps a finite state."""
+def test_too_large_a_step_is_rejected_and_the_run_goes_on():
+    """CFL 0.3 lets the front move more than the neighbour guard (0.25 dr) in one step: those
+    steps are rejected and retried with half the Δt (counted), and the run reaches its end
+    with a finite state and nothing through a wall (decisions.md D6)."""
     r = stress.collapse(t_end=0.1, cfl=0.3)
-    assert r["stopped"] is not None
-    assert "STEP_TOO_LARGE" in r["stopped"] and "step" in r["stopped"] and "t =" in r["stopped"]
+    assert r["stopped"] is None and r["rejected"] > 0
     assert r["last_good_state_finite"] and r["crossed_wall"] == 0
-    assert 0 < r["t"] < 0.1
 
 
 def test_one_command_runs_the_parts_asked_for(capsys):
