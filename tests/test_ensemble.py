@@ -14,7 +14,7 @@ from conftest import run_on_two_host_devices
 from jisph._ensemble import (Ensemble, grid_points, params_grid, process_slice,
                              simulate_batch, stack_params, unstack_params)
 
-BETAS = [0.90, 0.93, 0.95, 0.97]
+BETAS = [0.62, 0.66, 0.70, 0.74]  # around the flood scheme's 0.7 (decisions.md D5)
 T_END = 0.05
 CHUNK = 32
 SCENE = dict(a=0.05, dr=0.01, tank_length=0.2)  # 200 particles (50 fluid), 50 steps to 0.05 s
