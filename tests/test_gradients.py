@@ -21,7 +21,10 @@ def rollout():
                                   dt_max=0.5 * 0.2 * 0.01 / u_ref)
     sim = scene.simulation(chunk_steps=8)
     sim.advance(0.02)  # a moving free surface first
-    st0, nb0, p0 = sim.state, sim.nbrs, sim.params
+    # β = 0.94: the paper's value, where rule (11) flags the surface rows and their neighbours
+    # cross its ramp (at the flood scheme's 0.7 nothing in this collapse is near the threshold
+    # and dL/dβ is exactly 0, by AD and by differences alike)
+    st0, nb0, p0 = sim.state, sim.nbrs, sim.params.replace(beta=jnp.asarray(0.94))
     chunk = make_chunk(jisph.make_step(scene.config, scene.spec, sim.pair_capacity), 50)
 
     def loss(beta, mu):
