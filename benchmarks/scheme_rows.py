@@ -34,7 +34,14 @@ def run(case_name: str, overrides: dict) -> dict:
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = jisph.simulate(case)
+        try:
+            r = jisph.simulate(case)
+        except jisph.SimulationError as e:  # a run that stops: its time, step and cause
+            wall = time.perf_counter() - t0
+            return dict(case=case_name, over=overrides, scheme=case["scheme"]["name"],
+                        t=e.time, steps=e.step, wall=round(wall, 1),
+                        wall_per_s=round(wall / max(e.time, 1e-12), 1), lost=None,
+                        rejected=None, guarded=None, error=str(e)[:160])
     wall = time.perf_counter() - t0
     sim = r.simulation
     t = float(r.t[-1])
