@@ -27,8 +27,8 @@ Three layers, each usable on its own:
    the surface overturns (a plunging jet, a cavity) it is the area per length, not the upper
    surface, so compare it only with single-valued profiles (`spheric_test5_data` drops the
    overturned parts).
-   The particle-based level of `_scenes.level` (highest particle + dr/2) is not differentiable
-   (a max over a data-dependent set) and is not used here.
+   The kernel-sum level of `_reading.level` (a threshold crossing on a grid) is not
+   differentiable (a max over a data-dependent set) and is not used here.
 
 2. `Rollout` / `rollout` — a differentiable forward run that returns levels at observation
    points (t_p, x_p). The time step is fixed in advance: each interval between consecutive

@@ -24,7 +24,8 @@ def _provenance(result) -> list:
              f"t reached = {result.t[-1]:.4g} s",
              f"{c['case']['reference']}; frame: {c['case']['frame']}",
              "level = water-surface elevation above the channel floor y = 0 (m): the highest "
-             "fluid particle within dr of x, + dr/2; the bed elevation where dry"]
+             "point above x where the kernel sum of the fluid reaches 0.5 (docs/decisions.md "
+             "D7); the bed elevation where dry"]
     if o["length_scale"] != 1.0 or o["time_scale"] != 1.0:
         lines.append(f"scaled columns: X = x / {o['length_scale']} m, "
                      f"T = t / {o['time_scale']} s, level/L = level / {o['length_scale']} m")
