@@ -168,7 +168,10 @@ def _merge(defaults: dict, case: dict, path) -> dict:
 def _override(settings: dict, key: str, value, path) -> None:
     if "." in key:
         section, name = key.split(".", 1)
-        if section == "scheme" and _scheme_key_default(name) is not None:
+        if section == "scheme":
+            if _scheme_key_default(name) is None:
+                raise CaseError(f"override {key!r}: no such key (case {path}); allowed in "
+                                f"[scheme]: name, {', '.join(stage_names())}")
             settings[section][name] = _coerce(value, _scheme_key_default(name),
                                               f"override {key}")
             return

@@ -26,14 +26,6 @@ FRACTION = 0.5  # φ at the free surface
 GRID = 0.25  # the vertical (and the front's horizontal) grid, in dr
 
 
-def _w(r, h):
-    """Cubic spline W(r, h) in numpy (the kernel of `_kernels`)."""
-    q = r / h
-    s = 10.0 / (7.0 * math.pi * h * h)
-    return s * np.where(q < 1.0, 1.0 - 1.5 * q**2 + 0.75 * q**3,
-                        np.where(q < 2.0, 0.25 * (2.0 - q) ** 3, 0.0))
-
-
 def fraction_columns(xy, xs, y0, ny, dy, dr, h):
     """φ at the points (xs[i], y0[i] + k dy), k < ny: ``[len(xs), ny]`` (host, numpy)."""
     xs = np.asarray(xs, float)
@@ -57,7 +49,8 @@ def fraction_columns(xy, xs, y0, ny, dy, dr, h):
     ks = k0[:, None] + np.arange(-span, span + 1)[None, :]
     dx = xs[i] - xy[j, 0]
     dyk = y0[i][:, None] + ks * dy - xy[j, 1][:, None]
-    w = _w(np.sqrt(dx[:, None] ** 2 + dyk**2), h) * dr * dr
+    r = np.minimum(np.sqrt(dx[:, None] ** 2 + dyk**2), support)  # W(2h) = 0
+    w = np.asarray(K.w(r, h)) * dr * dr
     ok = (ks >= 0) & (ks < ny) & (w > 0)
     np.add.at(out, (np.broadcast_to(i[:, None], ks.shape)[ok], ks[ok]), w[ok])
     return out
@@ -92,10 +85,9 @@ def level(xy, x_stations, dr, floor, h):
     return _surface(phi, y_lo, dy, floor)
 
 
-def front(xy, dr, h, floor_fn=None):
+def front(xy, dr, h):
     """The surge front (m): the largest x where φ reaches 0.5 somewhere on the vertical (the
-    level stands above the bed), linear between columns dr/4 apart; nan without water.
-    `floor_fn` is unused by the reading (φ counts fluid only) and kept for the signature."""
+    level stands above the bed), linear between columns dr/4 apart; nan without water."""
     if xy.shape[0] == 0:
         return math.nan
     dx = dy = GRID * dr

@@ -242,7 +242,6 @@ def _guard_polyline(case, bed):
     """`SceneConfig.bed_polyline` of a channel: its bed surface between the end walls (a
     function of x), the back-wall face and the end-wall face (None for an open end); where the
     bed is not a function of x (a rectangular obstacle's vertical faces), the floor y = 0."""
-    from ._cases import CaseError
 
     g = case["geometry"]
     pts = [(float(a), float(b)) for a, b in bed if g["x_start"] < a < g["x_end"]]

@@ -4,12 +4,17 @@
     1. density      ρ⁰_i = Σ m W(r_i − r_j)                       (12)   [only with viscosity]
     2. predict      u* = u + (g + (μ/ρ)∇²u) Δt,  r* = r + u* Δt     (13)-(15)
     3. density*     prune pairs to 2h at r*; ρ*_i = Σ m W(r*_i − r*_j) (16)
-    4. surface      free-surface weight from ρ* < β (ρ0)_i         (11)
-    5. ppe          assemble (8) with source (19) and solve by CG  (17)-(19)
+    4. surface      free-surface weight from ρ* < β (ρ0)_i, the surface band   (11)
+    5. ppe          assemble (8) (+ the exterior of cut supports) with the scheme's
+                    source and dummy offsets, solve by CG            (17)-(19)
     6. correct      u_{n+1} = u* − (1/ρ*)∇P Δt                     (18), (20)
                     r_{n+1} = r_n + (u_{n+1} + u_n) Δt / 2          (21)
-    7. outflow      fluid past the open end leaves the active set
-    8. time step    Δt = cfl · dr / max(v_max, u_ref), capped       (10)
+    7. shift        Fickian shifting (the scheme's), then the guards
+    8. outflow      fluid past the open end leaves the active set
+    9. time step    the scheme's rule (10) or adaptive; a step past the list's reach is
+                    rejected and retried with half the Δt (adaptive)
+
+The stages' choices come from `SceneConfig.scheme` (`_schemes`, `_stages`; decisions.md D1).
 
 `SceneConfig` holds the static choices (decided at trace time: a scene without viscosity never
 traces the viscous stage, one without an open end never traces the outflow stage). `Params`

@@ -115,6 +115,8 @@ def test_every_case_runs_a_few_steps(built):
     ({"scheme.laplacian": "magic"}, "laplacian = 'magic'; allowed: projection, brookshaw"),
     ({"scheme.name": "nope"}, "unknown scheme 'nope'; allowed: flood, farmani2019"),
     ({"scheme.shifting": 1}, "scheme.shifting = 1: expected true/false"),
+    ({"scheme.nope": 1}, r"override 'scheme.nope': no such key .*allowed in \[scheme\]: name, "
+     "source"),
     ({"scheme.laplacian": "projection"}, "wall_source must be 'full' with laplacian='projection'"),
     ({"geometry.walls": "stairs"}, "geometry.walls = 'stairs'; allowed: 'fitted' or 'lattice'"),
     ({"outputs.front_tip": 0.02}, "override 'outputs.front_tip': no such key"),
