@@ -325,9 +325,13 @@ def main(argv=None):
         print(__version__)
         return 0
     if args.cmd == "list":
-        from ._cases import available_cases
+        from ._cases import CaseError, available_cases
 
-        for k, v in available_cases().items():
+        try:
+            cases = available_cases()
+        except CaseError as e:
+            _fail(str(e))
+        for k, v in cases.items():
             print(f"{k:22s} {v}")
         return 0
     if args.cmd in ("run", "validate"):

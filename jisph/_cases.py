@@ -17,9 +17,9 @@ import math
 import pathlib
 import tomllib
 
+from ._data import CASES_DIR, DATA_DIR, read_csv
 from ._schemes import DEFAULT_SCHEME, SCHEMES, get_scheme, stage_names
 
-CASES_DIR = pathlib.Path(__file__).resolve().parent.parent / "cases"
 DEFAULTS = CASES_DIR / "defaults.toml"
 
 # keys allowed inside the array-of-table entries, with their types
@@ -44,14 +44,21 @@ class CaseError(ValueError):
     """A case file or override is invalid; the message names the key, value and file."""
 
 
+def _check_cases_dir() -> None:
+    if not DEFAULTS.is_file():
+        raise CaseError(f"jisph's case files are missing: no {DEFAULTS.name} in {CASES_DIR} (the "
+                        "package data jisph.cases); reinstall jisph")
+
+
 def available_cases() -> dict:
     """``{name: description}`` of the case files in `cases/`."""
+    _check_cases_dir()
     out = {}
     for path in sorted(CASES_DIR.glob("*.toml")):
         if path.name == DEFAULTS.name:
             continue
-        with open(path, "rb") as fh:
-            out[path.stem] = tomllib.load(fh).get("case", {}).get("description", "")
+        case = _read(path).get("case", {})
+        out[path.stem] = case.get("description", "") if isinstance(case, dict) else ""
     return out
 
 
@@ -110,8 +117,6 @@ def _check_table(entry, keys: dict, where: str, required=None):
 def _check_data_file(entry: dict, where: str) -> None:
     """The data file exists (in cases/data or as a path) and has its kind's columns: found at
     load time, before a run, not after it."""
-    from ._data import DATA_DIR, read_csv
-
     f = pathlib.Path(entry["file"])
     p = f if f.is_absolute() or f.exists() else DATA_DIR / f
     if not p.is_file():
@@ -339,6 +344,7 @@ def load_case(name_or_path, **overrides) -> Case:
 
     Raises `CaseError` naming the problem (unknown case, key, type or value, and the file).
     """
+    _check_cases_dir()
     p = pathlib.Path(str(name_or_path))
     if p.suffix != ".toml":
         p = CASES_DIR / f"{name_or_path}.toml"

@@ -75,6 +75,8 @@ class Result:
       snapshots: ``{t: dict(position, velocity, pressure, kind, active)}`` at the profile times.
       error: the `SimulationError` that stopped the run early, or None.
       wall_time: seconds of wall time of the run (compilation included).
+      saved_state: the particle state of the newest complete frame, for a result read back
+        with `load_result` (`simulation` is None then); `state` returns it.
     """
 
     case: Case
@@ -92,6 +94,7 @@ class Result:
     error: Optional[SimulationError]
     wall_time: float
     probe_pressures: Optional[np.ndarray] = None
+    saved_state: object = None
 
     @property
     def probes(self) -> np.ndarray:
@@ -100,7 +103,14 @@ class Result:
 
     @property
     def state(self):
-        return self.simulation.state
+        """The final `ParticleState` of the run (for a result read back with `load_result`: the
+        state of the run directory's newest complete frame)."""
+        if self.simulation is not None:
+            return self.simulation.state
+        if self.saved_state is not None:
+            return self.saved_state
+        raise ValueError("this Result holds no particle state: it has neither a simulation nor "
+                         "a saved frame state")
 
     @property
     def gauges(self) -> dict:
@@ -426,8 +436,8 @@ def _restore(frame, sim, samples, snaps, frames, times):
 
 def load_result(run_dir) -> Result:
     """The `Result` of a run directory, from its ``case.json`` and newest complete frame
-    (samples and snapshots; `simulation` is None, `error` the stop message
-    as a string when the run stopped). Used by ``jisph plot``."""
+    (samples, snapshots and the frame's particle state as `state`; `simulation` is None,
+    `error` the stop message as a string when the run stopped). Used by ``jisph plot``."""
     from ._output import RunDirectory
 
     rd = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
@@ -435,6 +445,8 @@ def load_result(run_dir) -> Result:
     frame = rd.latest_state()
     if frame is None:
         raise FileNotFoundError(f"no complete frame in {rd.state_dir}")
+    from ._output import state_from_arrays
+
     a, meta = frame.arrays, frame.meta
     scene = case.build()
     g = case["geometry"]
@@ -453,4 +465,5 @@ def load_result(run_dir) -> Result:
                  front=smp["front"], outflow=smp["outflow"], lost=smp["lost"], snapshots=snaps,
                  error=meta.get("stopped"), wall_time=float(meta["wall_time"]),
                  probe_pressures=np.asarray(smp["probe_pressures"], float).reshape(
-                     len(smp["t"]), len(probes)))
+                     len(smp["t"]), len(probes)),
+                 saved_state=state_from_arrays(a))
