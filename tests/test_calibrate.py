@@ -221,7 +221,20 @@ def test_adam_loop_reports_history(twin):
     assert res.grad_history["mu"][0] == pytest.approx(_evaluate(twin, "none")[1]["mu"],
                                                       rel=1e-10)
     assert res.loss_history[-1] < res.loss_history[0]  # Adam moved downhill
-    assert 0.5 < res.values["beta"] < 0.99 and res.values["mu"] > 0
+    # Adam's first step is -lr g / (|g| + eps) in the unconstrained θ (optax defaults, lr 0.1):
+    # the recorded gradient has the sign and the transform that the loop applied
+    for name in ("beta", "mu"):
+        v = res.value_history[name]
+        th = [float(obj.theta({name: v[k]})[name]) for k in (0, 1)]
+        g = res.grad_history[name][0] * float(jax.grad(obj.transforms[name].forward)(th[0]))
+        assert th[1] - th[0] == pytest.approx(-0.1 * g / (abs(g) + 1e-8), rel=1e-6), name
+    # the reported values are the best iterate's; μ moved toward the truth (1 -> 0.82, while
+    # β first moves away, 0.86 -> 0.844: μ's misfit dominates at the start)
+    best = int(np.argmin(res.loss_history))
+    assert res.misfit_after == pytest.approx(math.sqrt(res.loss_history[best]), rel=1e-12)
+    for name in ("beta", "mu"):
+        assert res.values[name] == res.value_history[name][best], name
+    assert abs(res.values["mu"] - MU_TRUE) < 0.9 * abs(MU0 - MU_TRUE)
 
 
 # -- the tutorial notebook --------------------------------------------------------------------

@@ -179,6 +179,23 @@ def test_bad_resume_and_plot_exit_2(tmp_path, args, message):
     assert not (tmp_path / "nothing").exists()
 
 
+def test_load_result_gives_the_state_of_the_last_frame(uninterrupted):
+    """A result read back from its run directory has the final particle state (that of the
+    newest frame, t = 0.1 s), not an AttributeError of the missing simulation."""
+    import numpy as np
+
+    from jisph._output import load_state
+    from jisph._run import load_result
+
+    res = load_result(uninterrupted)
+    assert res.simulation is None
+    arrays, _ = load_state(uninterrupted / "state" / "state_00005.npz")
+    st = res.state
+    assert float(st.time) == pytest.approx(0.1, abs=1e-12)
+    for key in ("position", "velocity", "pressure", "kind", "active", "step"):
+        assert np.array_equal(np.asarray(getattr(st, key)), arrays[key]), key
+
+
 def test_plot_redraws_from_the_run_directory(tmp_path, uninterrupted):
     """`jisph plot OUTDIR` draws the comparison, the snapshots and an animation from the
     files alone (Agg, no display): non-empty images."""
@@ -210,13 +227,28 @@ def calibrated(tmp_path_factory):
 def test_calibrate_writes_its_fit(calibrated):
     """`jisph calibrate` on a coarse SPHERIC Test 5 to the first measured snapshot: the
     summary and the points are written, the misfit does not grow (Levenberg-Marquardt
-    accepts only steps that lower the loss)."""
+    accepts only steps that lower the loss); the summary reports the best iterate, and its
+    misfits are the RMS of the written levels against the measured ones."""
+    import math
+
+    import numpy as np
+
+    from jisph._output import read_table
+
     out = calibrated
     s = json.loads((out / "calibration.json").read_text())
     assert s["parameters"] == ["beta", "mu"] and s["points"] > 20
     assert s["misfit_after_m"] <= s["misfit_before_m"]
-    assert 0.5 < s["calibrated"]["beta"] < 0.99 and s["calibrated"]["mu"] > 0
-    assert (out / "calibration.csv").read_text().count("\n") > s["points"]
+    best = int(np.argmin(s["loss_history_m2"]))
+    for name in ("beta", "mu"):
+        assert s["value_history"][name][0] == pytest.approx(s["start"][name], rel=1e-12)
+        assert s["calibrated"][name] == s["value_history"][name][best], name
+    assert s["misfit_after_m"] == math.sqrt(s["loss_history_m2"][best])
+    cols, _, _ = read_table(out / "calibration.csv")
+    assert len(cols["t_s"]) == s["points"]
+    for which in ("before", "after"):
+        rms = math.sqrt(np.mean((cols[f"{which}_m"] - cols["measured_m"]) ** 2))
+        assert rms == pytest.approx(s[f"misfit_{which}_m"], rel=1e-9), which
 
 
 @pytest.mark.slow  # a joint calibration through the CLI, about 1 min (objective: test_experiments)
