@@ -15,7 +15,7 @@ _jax.config.update("jax_enable_x64", True)
 from ._calibrate import CalibrationResult, Objective, calibrate  # noqa: E402
 from ._cases import Case, CaseError, available_cases, load_case  # noqa: E402
 from ._ensemble import EnsembleResult, params_grid, simulate_batch, stack_params  # noqa: E402
-from ._experiments import SceneBatch, stack_scenes  # noqa: E402
+from ._layout import SceneBatch, stack_scenes  # noqa: E402
 from ._geometry import Geometry  # noqa: E402
 from ._neighbors import NeighborSpec  # noqa: E402
 from ._pressure import PPESystem, SolveInfo, dense_solve, make_cg_solve  # noqa: E402

@@ -3,62 +3,10 @@ free-surface profiles (issue 4).
 
 Three layers, each usable on its own:
 
-1. `smooth_level` — a differentiable water level. The depth at x is the fluid area per unit
-   length of channel,
+1. `smooth_level` (`_rollout`): a differentiable water level (the equivalent depth).
 
-       d(x) = Σ_j  dr² · K(x − x_j)  /  Σ_c dr · K(x − x_c),        level(x) = bed(x) + d(x),
-
-   summed over the active fluid particles j (each carries the area dr² of its mass ρ0 dr²),
-   with K the normalised 1D cubic B-spline (the M4 kernel: K(u) = 2/(3w) M4(|u|/w), ∫K = 1,
-   support ±2w) of width w = `level_width`·dr. The denominator runs over the fixed column
-   centres x_c = x_lo + (c + ½) dr of the channel [x_lo, x_hi]; it is exactly 1 in the
-   interior (see below) and corrects the truncated support within 2w of an end wall. It does
-   not depend on the particles or the parameters.
-   Accuracy (measured, `tests/test_calibrate.py`): on a flat layer on the initial lattice the
-   numerator and the denominator share the same column sum, so the estimate is n·dr to
-   round-off (|error| < 1e-15 m) for any w, end walls included. For integer w/dr the B-spline
-   is moreover a partition of unity for any offset (Σ_c dr K(x − c·dr − a) = 1), so a layer
-   shifted off the columns is still exact in the interior; for w = 1.2 dr (= h) it is not
-   (the column sum ripples by 0.18 %, a shifted layer is off by 0.26 %). Default w = 2 dr: on
-   the small column collapse of the tests the misfit over μ was non-monotone with w = dr
-   (plateaus and bumps of 0.2 mm, particle noise at the front) and smooth and monotone on
-   both sides of the truth with w = 2 dr. Once the particles leave the lattice the estimate
-   carries their disorder as noise, smoothed over ±2w. It is the *equivalent depth*: where
-   the surface overturns (a plunging jet, a cavity) it is the area per length, not the upper
-   surface, so compare it only with single-valued profiles (`spheric_test5_data` drops the
-   overturned parts).
-   The kernel-sum level of `_reading.level` (a threshold crossing on a grid) is not
-   differentiable (a max over a data-dependent set) and is not used here.
-
-2. `Rollout` / `rollout` — a differentiable forward run that returns levels at observation
-   points (t_p, x_p). The time step is fixed in advance: each interval between consecutive
-   observation times is cut into the fewest equal steps no longer than `dt_max`, so every
-   observation time is hit exactly and the schedule does not depend on the parameters (the
-   step's own CFL rule (10) is still computed and reported in `RolloutInfo.dt_rule`; a run
-   whose fixed step exceeds it by more than 5 % warns). The step is `make_step` as the
-   forward runs use it, including the neighbour list (integer indices carried, never
-   differentiated) and the CG solve, which `lax.custom_linear_solve` differentiates
-   implicitly (an adjoint CG solve, no unrolled iterations). Checkpointing policies:
-
-     "none"  plain `lax.scan`: reverse mode stores every step's residuals (memory ∝ N steps);
-     "step"  `jax.checkpoint` per step: stores each step's input carry, recomputes the step
-             in the backward pass (memory ∝ N small carries, one extra forward);
-     "sqrt"  nested scans: ⌈N/L⌉ segments of L ≈ √N steps; each segment is checkpointed and
-             so is each step inside it. The backward pass stores ⌈N/L⌉ segment carries, then,
-             segment by segment, L step carries and one step's residuals: memory ∝ 2√N small
-             carries (sub-linear), two extra forwards. Steps padding the last segment are
-             no-ops (`lax.cond`). With ``inner_checkpoint=False`` the steps inside a segment
-             are not checkpointed (one extra forward, but L steps of full residuals).
-
-   Measured (benchmarks/gradient_cost.py, 5k particles): a step's full residuals are about
-   60× its carry (the pair tables), so "none" is out of reach beyond a few tens of steps
-   (127 MB per step), "step" grows by one carry (about 2 MB, mostly the neighbour list) per
-   step, and "sqrt" stays within a few hundred MB at 4000 steps.
-
-   All three give the same numbers (tested to 1e-10 relative). The tables are allocated with
-   head room (`capacity_factor`) and are not grown during a rollout: any overflow, and any
-   fatal code, makes `Rollout.check` raise `RolloutError` (a result from an overflowed table
-   is never used).
+2. `Rollout` / `rollout` (`_rollout`): a differentiable forward run on a fixed step schedule,
+   with checkpointing policies.
 
 3. `calibrate` / `Objective` — the loss is the mean squared level misfit at the measured
    points,
@@ -99,437 +47,21 @@ from __future__ import annotations
 import dataclasses
 import math
 import time as _time
-import warnings
 from typing import Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from . import _geometry as geo
-from . import _kernels as K
-from . import _neighbors as nb
-from ._results import FATAL, RECOVERABLE, Code, describe
-from ._state import Kind, Params
+from ._state import Params
 from ._validate import overturned  # noqa: F401  (public here too)
-from ._step import SceneConfig, initial_state, make_step, surface_weight
+from ._step import SceneConfig, initial_state
+from ._layout import SceneBatch, stack_scenes
+from ._rollout import (CFLWarning, LevelGauge, Rollout, RolloutError, RolloutInfo,  # noqa: F401
+                       BatchRollout, gauge_for, rollout, schedule, smooth_level)
 
-CHECKPOINTS = ("none", "step", "sqrt")
 DEFAULT_BOUNDS = {"beta": (0.5, 0.99), "mu": (0.0, math.inf)}
-_STOP = int(RECOVERABLE | FATAL)
-
-
-class RolloutError(RuntimeError):
-    """A differentiable rollout overflowed a table or hit a fatal code; its result is invalid."""
-
-    def __init__(self, code: int, detail: str = ""):
-        self.code = Code(int(code))
-        msg = f"rollout invalid: {describe(code)}"
-        if detail:
-            msg += f" ({detail})"
-        super().__init__(msg)
-
-
-class CFLWarning(UserWarning):
-    """The fixed time step of a rollout exceeded the step's CFL rule (10)."""
-
-
-# -- 1. smooth level ---------------------------------------------------------------------------
-
-def depth_kernel(u, width):
-    """Normalised 1D cubic B-spline, K(u) = 2/(3w)·M4(|u|/w), ∫K du = 1, support |u| < 2w."""
-    q = jnp.abs(u) / width
-    inner = 1.0 - 1.5 * q**2 + 0.75 * q**3
-    outer = 0.25 * jnp.clip(2.0 - q, 0.0) ** 3
-    return (2.0 / (3.0 * width)) * jnp.where(q < 1.0, inner, outer)
-
-
-@dataclasses.dataclass(frozen=True)
-class LevelGauge:
-    """The smooth level estimator of the module docstring, for one channel.
-
-    Attributes:
-      dr: particle spacing (m); each fluid particle carries the area dr².
-      x_range: ``(x_lo, x_hi)`` of the channel the fluid can occupy (end walls).
-      width: kernel width w in units of dr (default 2; see the module docstring).
-      bed: bed elevation, a callable ``bed(x)`` (jnp) or None for a flat bed at y = 0.
-    """
-
-    dr: float
-    x_range: tuple
-    width: float = 2.0
-    bed: Optional[Callable] = None
-
-    def columns(self):
-        lo, hi = self.x_range
-        n = max(1, int(round((hi - lo) / self.dr)))
-        return lo + (np.arange(n) + 0.5) * (hi - lo) / n
-
-    def normaliser(self, x):
-        """Σ_c dr K(x − x_c) over the channel's column centres (host, numpy-compatible)."""
-        xc = jnp.asarray(self.columns())
-        w = self.width * self.dr
-        return jnp.sum(self.dr * depth_kernel(jnp.asarray(x)[..., None] - xc, w), axis=-1)
-
-    def depth(self, x, position_x, weight):
-        """d(x) for stations ``x[P]`` from particle abscissae ``position_x[..., N]`` and weights
-        ``weight[..., N]`` (1 for active fluid, 0 otherwise); broadcasts over leading axes."""
-        w = self.width * self.dr
-        k = depth_kernel(x[..., None] - position_x, w)
-        num = self.dr * self.dr * jnp.sum(weight * k, axis=-1)
-        return num / self.normaliser(x).astype(num.dtype)
-
-    def level(self, x, position_x, weight):
-        d = self.depth(x, position_x, weight)
-        return d if self.bed is None else d + self.bed(x)
-
-
-def smooth_level(state, x, dr, x_range, width=2.0, bed=None):
-    """Differentiable water level at stations `x` from a `ParticleState` (see module doc)."""
-    gauge = LevelGauge(float(dr), tuple(float(v) for v in x_range), float(width), bed)
-    x = jnp.asarray(x, state.position.dtype)
-    wt = ((state.kind == Kind.FLUID) & state.active).astype(state.position.dtype)
-    return gauge.level(x, state.position[:, 0], wt)
-
-
-def gauge_for(scene, width=2.0, bed=None, x_range=None) -> LevelGauge:
-    """A `LevelGauge` for a scene: channel ends from the outer x extent of its solid polylines
-    (the tank's walls), unless `x_range` is given."""
-    if x_range is None:
-        pts = np.concatenate([np.asarray(p) for p in scene.geometry.polylines])
-        x_range = (float(pts[:, 0].min()), float(pts[:, 0].max()))
-    return LevelGauge(float(scene.config.dr), tuple(float(v) for v in x_range), float(width),
-                      bed)
-
-
-def make_solve(rtol: float, maxiter: int):
-    """The PCG of `_pressure.make_cg_solve` with a guarded warm start.
-
-    `lax.custom_linear_solve` calls the forward solve also for the tangent systems of forward
-    mode (`jax.jvp`, `jax.jacfwd`), whose right-hand side has another scale than the pressure;
-    started from the previous pressure, a zero tangent right-hand side (β before any particle
-    reaches the smooth ramp) then ran CG to `maxiter` towards a zero residual and produced
-    0/0 = NaN (measured). Here the warm start is used only when it beats zero
-    (‖b − A x0‖ < ‖b‖): a zero right-hand side then costs no iteration, and a primal solve
-    changes only where the previous pressure is a worse start than zero. The adjoint solve
-    starts from zero, as in `_pressure`.
-    """
-    from ._pressure import _pcg, preconditioner
-
-    def solve(system, b, x0):
-        precond = preconditioner(lax.stop_gradient(system))
-        x0 = lax.stop_gradient(x0)
-
-        def fwd(matvec, rhs):
-            r0 = rhs - matvec(x0)
-            start = jnp.where(jnp.sum(r0 * r0) < jnp.sum(rhs * rhs), x0, jnp.zeros_like(x0))
-            return _pcg(matvec, rhs, start, precond, rtol, maxiter)
-
-        def adj(matvec, rhs):
-            return _pcg(matvec, rhs, jnp.zeros_like(rhs), precond, rtol, maxiter)
-
-        return lax.custom_linear_solve(system.matvec, b, fwd, adj, symmetric=False, has_aux=True)
-
-    return solve
-
-
-# -- 2. differentiable rollout -----------------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True)
-class RolloutInfo:
-    """Diagnostics of a rollout (per-step arrays have one entry per scheduled step).
-
-    Attributes:
-      code: `Code` bit mask OR-ed over all steps (0 = clean).
-      dt: the fixed step used (s).
-      dt_rule: the step's own CFL rule (10) after each step (s).
-      cg_iterations: forward CG iterations per step.
-      v_max: largest fluid speed after each step (m/s).
-      n_partial: fluid particles with a smooth surface weight strictly between 0 and 1.
-      n_flipped: fluid particles whose classification (weight < ½: free surface) changed
-        from the previous step.
-      time: simulated time at the end.
-    """
-
-    code: jax.Array
-    dt: jax.Array
-    dt_rule: jax.Array
-    cg_iterations: jax.Array
-    v_max: jax.Array
-    n_partial: jax.Array
-    n_flipped: jax.Array
-    time: jax.Array
-
-
-jax.tree_util.register_dataclass(
-    RolloutInfo, data_fields=["code", "dt", "dt_rule", "cg_iterations", "v_max", "n_partial",
-                              "n_flipped", "time"], meta_fields=[])
-
-
-def schedule(t_start: float, times: Sequence[float], dt_max: float):
-    """Fixed-step schedule to the strictly increasing observation `times` (s).
-
-    Returns ``(dt[N], obs[N])``: the step lengths, and for each step the index of the time it
-    ends on (len(times) where it ends on none). Each interval is cut into ceil(Δ/dt_max) equal
-    steps, so every time is hit exactly; a time equal to `t_start` takes no step (its
-    observation is the start state).
-    """
-    times = np.asarray(times, float)
-    if np.any(np.diff(times) <= 0):
-        raise ValueError("observation times must be strictly increasing")
-    if not dt_max > 0:
-        raise ValueError(f"dt_max must be > 0, got {dt_max!r}")
-    dts, obs = [], []
-    t = float(t_start)
-    for k, tk in enumerate(times):
-        gap = tk - t
-        if gap < -1e-12 * max(1.0, abs(t)):
-            raise ValueError(f"observation time {tk} lies before the start time {t}")
-        if gap <= 1e-12 * max(1.0, abs(t)):
-            if dts:
-                raise ValueError(f"observation time {tk} repeats")
-            continue  # an observation of the start state
-        m = int(math.ceil(gap / dt_max - 1e-9))
-        dts.extend([gap / m] * m)
-        obs.extend([len(times)] * (m - 1) + [k])
-        t = float(tk)
-    return np.asarray(dts), np.asarray(obs, np.int32)
-
-
-class Rollout:
-    """A compiled-once differentiable forward run of a scene to observation points.
-
-    Args:
-      scene: a `Scene` (its state is the start; its config decides the static choices).
-      t_obs, x_obs: ``[M]`` observation points (s, m); `__call__` returns ``levels[M]``.
-      checkpoint: "none", "step" or "sqrt" (module docstring).
-      dt_max: longest fixed step (s); default: the scene's `SceneConfig.dt_max`, else
-        cfl·dr / (2 u_ref) (a front moving at 2 u_ref ≈ 2 sqrt(g H), the dam-break limit).
-      capacity_factor: head room of the neighbour, cell and pair tables over their initial
-        need (they are not grown during a rollout; an overflow raises in `check`).
-      segment_length: steps per checkpointed segment for "sqrt" (default ceil(sqrt(N))).
-      inner_checkpoint: for "sqrt", also checkpoint each step inside a segment (default).
-      level_width, bed, x_range: of the `LevelGauge`.
-      cg_rtol: override the scene's CG tolerance (the adjoint solve uses the same).
-    """
-
-    def __init__(self, scene, t_obs, x_obs, checkpoint: str = "none", dt_max=None,
-                 capacity_factor: float = 1.5, segment_length: Optional[int] = None,
-                 level_width: float = 2.0, bed=None, x_range=None, cg_rtol=None,
-                 params: Optional[Params] = None, inner_checkpoint: bool = True):
-        self._configure(scene.config, scene.spec, checkpoint, cg_rtol)
-        config = self.config
-        p = scene.params if params is None else params
-        state = scene.state
-        t_obs = np.asarray(t_obs, float).ravel()
-        x_obs = np.asarray(x_obs, float).ravel()
-        if t_obs.shape != x_obs.shape:
-            raise ValueError(f"t_obs and x_obs differ in shape: {t_obs.shape} vs {x_obs.shape}")
-        self.t_obs, self.x_obs = t_obs, x_obs
-        self._set_schedule(float(state.time), dt_max, [p])
-        self.gauge = gauge_for(scene, level_width, bed, x_range)
-        kind = np.asarray(state.kind)
-        self.fluid_index = np.flatnonzero(kind == int(Kind.FLUID))
-        # tables with head room, never grown inside the rollout
-        probe = nb.allocate(self.spec, state.position)
-        k0, c0 = probe.idx.shape[1], probe.cell_list_capacity
-        self.nbrs = nb.allocate(self.spec, state.position,
-                                min_capacity=int(math.ceil(k0 * capacity_factor)),
-                                min_cell_capacity=int(math.ceil(c0 * capacity_factor)))
-        from ._simulate import count_pairs
-
-        h = float(p.h_over_dr) * config.dr
-        n_pair = count_pairs(np.asarray(self.nbrs.idx), np.asarray(state.position),
-                             K.SUPPORT * h)
-        self.pair_capacity = min(int(math.ceil(n_pair * capacity_factor)) + 2,
-                                 self.nbrs.idx.shape[1])
-        nb.check_fluid_rows(self.spec, state)
-        self.solids = None  # walls and dummies never move: their mutual pairs found once
-        if config.uses_static_solid_pairs:
-            self.solids = nb.solid_pairs(self.spec, state, K.SUPPORT * h, config.dr,
-                                         idx=self.nbrs.idx, factor=capacity_factor,
-                                         moving=config.moving_mask(state.n))
-        self.state = state
-        self._build_step(segment_length, inner_checkpoint)
-
-    def _configure(self, config, spec, checkpoint, cg_rtol):
-        """The scene config (with the rollout's own `cg_rtol`, if given) and checkpointing."""
-        if checkpoint not in CHECKPOINTS:
-            raise ValueError(f"checkpoint = {checkpoint!r}; allowed: {', '.join(CHECKPOINTS)}")
-        if cg_rtol is not None:
-            config = dataclasses.replace(config, cg_rtol=float(cg_rtol))
-        self.config, self.spec, self.checkpoint = config, spec, checkpoint
-        self.dtype = config.jdtype
-
-    def _set_schedule(self, t0, dt_max, params_list):
-        """The fixed-step schedule from t0 through the unique times of `self.t_obs`: by
-        default Δt ≤ cfl·dr/(2 u_ref), the smallest over `params_list`."""
-        if dt_max is None:
-            dt_max = self.config.dt_max
-        if dt_max is None:
-            dt_max = min(float(p.cfl) * self.config.dr / (2.0 * float(p.u_ref))
-                         for p in params_list)
-        self.dt_max = float(dt_max)
-        self.times = np.unique(self.t_obs)
-        self.slot = np.searchsorted(self.times, self.t_obs).astype(np.int32)
-        self.dts, self.obs = schedule(t0, self.times, self.dt_max)
-        self.n_steps = len(self.dts)
-        if self.n_steps == 0:
-            raise ValueError("no steps to take: every observation time is the start time")
-
-    def _build_step(self, segment_length, inner_checkpoint):
-        """The compiled-once step (with the rollout's solve) and the checkpoint segments."""
-        if segment_length is None:
-            segment_length = int(math.ceil(math.sqrt(self.n_steps)))
-        self.segment_length = max(1, min(int(segment_length), self.n_steps))
-        self.inner_checkpoint = bool(inner_checkpoint)
-        self._step = make_step(self.config, self.spec, self.pair_capacity,
-                               solve=make_solve(self.config.cg_rtol, self.config.cg_maxiter),
-                               solids=self.solids)
-        self._jitted = None
-
-    # -- the pure function -----------------------------------------------------------------
-    def levels(self, params: Params, state=None, nbrs=None):
-        """``(levels[M], RolloutInfo)``: pure, jit- and grad-able in `params`."""
-        state = self.state if state is None else state
-        nbrs = self.nbrs if nbrs is None else nbrs
-        (bx, bw), info = self.trajectory(params, state, nbrs)
-        slot = jnp.asarray(self.slot)
-        xq = jnp.asarray(self.x_obs, state.position.dtype)
-        return self.gauge.level(xq, bx[slot], bw[slot]), info
-
-    def trajectory(self, params: Params, state, nbrs):
-        """``((x[S+1, F], w[S+1, F]), RolloutInfo)``: the x of the particles of
-        `fluid_index` and their weights (1 active, 0 left) at each of the S observation
-        times (slot S is scratch), for the gauge. Pure, vmap- and grad-able."""
-        dtype = state.position.dtype
-        step = self._step
-        fidx = jnp.asarray(self.fluid_index)
-        n_slots = len(self.times)
-        rho_lat = K.lattice_density(params.h_over_dr, params.rho0)
-        inf = jnp.asarray(jnp.inf, dtype)
-        fluid = state.kind == Kind.FLUID
-
-        def weights_of(st):
-            s = surface_weight(st.density, rho_lat, params, self.config.free_surface)
-            return s
-
-        def one(core, params, dt):
-            st, nl, code, surf = core
-            st = st.replace(dt=dt.astype(st.dt.dtype))
-            (new, nl, code), info = step((st, nl, code), params, inf)
-            s = weights_of(new)
-            live = fluid & new.active
-            partial = jnp.sum(live & (s > 0) & (s < 1)).astype(jnp.int32)
-            now = s < 0.5
-            flipped = jnp.sum(live & (now != surf)).astype(jnp.int32)
-            diag = (new.dt, info.cg_iterations, info.v_max, partial, flipped)
-            return (new, nl, code, now), diag
-
-        def snap(buf, core, k):
-            st = core[0]
-            x = st.position[fidx, 0]
-            w = st.active[fidx].astype(dtype)
-            bx, bw = buf
-            return (lax.dynamic_update_index_in_dim(bx, x, k, 0),
-                    lax.dynamic_update_index_in_dim(bw, w, k, 0))
-
-        zero_diag = (jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
-                     jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-
-        surf0 = weights_of(state) < 0.5
-        core0 = (state, nbrs, jnp.asarray(0, jnp.int32), surf0)
-        x0 = state.position[fidx, 0]
-        w0 = state.active[fidx].astype(dtype)
-        # slot n_slots is the scratch slot written by steps that reach no observation time
-        buf0 = (jnp.broadcast_to(x0, (n_slots + 1,) + x0.shape),
-                jnp.broadcast_to(w0, (n_slots + 1,) + w0.shape))
-        dts = jnp.asarray(self.dts, dtype)
-        obs = jnp.asarray(self.obs, jnp.int32)
-
-        if self.checkpoint in ("none", "step"):
-            advance = jax.checkpoint(one) if self.checkpoint == "step" else one
-
-            def body(carry, xs):
-                core, buf = carry
-                dt, k = xs
-                core, diag = advance(core, params, dt)
-                return (core, snap(buf, core, k)), diag
-
-            (core, buf), diag = lax.scan(body, (core0, buf0), (dts, obs))
-        else:
-            seg = self.segment_length
-            n_seg = int(math.ceil(self.n_steps / seg))
-            pad = n_seg * seg - self.n_steps
-            valid = jnp.concatenate([jnp.ones(self.n_steps, bool), jnp.zeros(pad, bool)])
-            dts_p = jnp.concatenate([dts, jnp.full((pad,), dts[-1], dtype)])
-            obs_p = jnp.concatenate([obs, jnp.full((pad,), n_slots, jnp.int32)])
-
-            advance = jax.checkpoint(one) if self.inner_checkpoint else one
-
-            def inner(carry, xs):
-                core, buf = carry
-                dt, k, ok = xs
-                core, diag = lax.cond(ok, lambda c: advance(c, params, dt),
-                                      lambda c: (c, zero_diag), core)
-                return (core, snap(buf, core, k)), diag
-
-            @jax.checkpoint
-            def segment(carry, xs):
-                return lax.scan(inner, carry, xs)
-
-            shaped = tuple(a.reshape((n_seg, seg)) for a in (dts_p, obs_p, valid))
-            (core, buf), diag = lax.scan(segment, (core0, buf0), shaped)
-            diag = tuple(d.reshape((-1,))[: self.n_steps] for d in diag)
-
-        st_end, _, code, _ = core
-        info = RolloutInfo(code, dts, diag[0], diag[1], diag[2], diag[3], diag[4], st_end.time)
-        return buf, info
-
-    __call__ = levels
-
-    # -- host-side helpers -----------------------------------------------------------------
-    def check(self, info: RolloutInfo, what: str = "rollout"):
-        """Raise `RolloutError` on any table overflow or fatal code; warn on CG limits and on
-        a fixed step above the CFL rule."""
-        code = int(info.code)
-        if code & _STOP:
-            hint = ("raise capacity_factor" if code & int(RECOVERABLE) else
-                    "lower dt_max or change the parameters")
-            raise RolloutError(code, f"{what}, {self.n_steps} fixed steps; {hint}")
-        if code & Code.CG_NOT_CONVERGED:
-            warnings.warn(f"{what}: {describe(Code.CG_NOT_CONVERGED)}", UserWarning,
-                          stacklevel=3)
-        ratio = float(np.max(np.asarray(info.dt) / np.asarray(info.dt_rule)))
-        if ratio > 1.05:
-            warnings.warn(f"{what}: the fixed step is {ratio:.2f}x the CFL rule (10) at its "
-                          "worst; lower dt_max", CFLWarning, stacklevel=3)
-        return info
-
-    def run(self, params: Params):
-        """Jitted forward run with `check`: ``(levels as numpy, RolloutInfo)``."""
-        if self._jitted is None:
-            self._jitted = jax.jit(lambda p, s, n: self.levels(p, s, n))
-        lv, info = self._jitted(params, self.state, self.nbrs)
-        self.check(info)
-        return np.asarray(lv), info
-
-
-def rollout(scene, params: Params, t_obs, x_obs, checkpoint: str = "none", **kwargs):
-    """Differentiable forward run: levels at the observation points ``(t_obs[M], x_obs[M])``.
-
-    Returns ``(levels[M], RolloutInfo)``. Traceable in `params` (use it inside `jax.grad`);
-    called with concrete values it also checks the result (`Rollout.check`: raises
-    `RolloutError` on any overflow or fatal code). Builds a `Rollout` each call (host work:
-    table allocation); for repeated calls build a `Rollout` once. Keyword arguments: those
-    of `Rollout`.
-    """
-    ro = Rollout(scene, t_obs, x_obs, checkpoint=checkpoint, params=params, **kwargs)
-    lv, info = ro.levels(params)
-    if not isinstance(info.code, jax.core.Tracer):
-        ro.check(info)
-    return lv, info
 
 
 # -- 3. calibration ----------------------------------------------------------------------------
@@ -633,8 +165,7 @@ class Objective:
                  parameters: Sequence[str] = ("beta", "mu"), bounds: Optional[dict] = None,
                  checkpoint: str = "sqrt", weights=None, rollout_kwargs: Optional[dict] = None):
         multi = isinstance(scene_or_case, (list, tuple)) or hasattr(scene_or_case, "scenes")
-        if multi:  # several experiments: one BatchRollout (`_experiments`)
-            from ._experiments import SceneBatch, stack_scenes
+        if multi:  # several experiments: one BatchRollout (`_rollout.BatchRollout`)
 
             batch = (scene_or_case if isinstance(scene_or_case, SceneBatch)
                      else stack_scenes([_resolve(s) for s in scene_or_case]))
@@ -672,7 +203,6 @@ class Objective:
         self.weights = None if weights is None else np.asarray(weights, float).ravel()
         self.scene, self.params0, self.parameters = scene, params0, parameters
         if multi:
-            from ._experiments import BatchRollout
 
             self.t, self.x, self.y = (np.concatenate(v) for v in zip(*points))
             self.rollout = BatchRollout(batch, [(t, x) for t, x, _ in points],
@@ -904,7 +434,7 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
     Args:
       scene_or_case: a `Scene`, or a case name ("spheric_test5"); or several experiments
         calibrated at once: a list of scenes sharing one `SceneConfig` (or a `SceneBatch`),
-        run as one vmapped rollout (`_experiments.BatchRollout`; sharded over the local
+        run as one vmapped rollout (`_rollout.BatchRollout`; sharded over the local
         devices when there are several). The calibrated parameters are shared; every other
         `Params` field stays each experiment's own. The loss pools all their points.
       data: measured points ``(t[M] s, x[M] m, level[M] m)`` (see `as_points`); for

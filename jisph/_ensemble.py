@@ -30,7 +30,7 @@ Cost model under ``vmap``: a batched ``lax.cond`` evaluates both branches and se
 steps after a member reached its target are computed and discarded, and each CG solve runs as
 many iterations as the slowest member of the batch needs (the CG loop condition is an "any"
 over the members). jax-md's "rebuild only past half the skin" test would also become a select
-and rebuild every list at every step; `_synced_update` keeps it a real cond by letting the
+and rebuild every list at every step; `_driver.synced_update` keeps it a real cond by letting the
 members agree on when to rebuild. Measured on the 2-core CPU (benchmarks/ensemble.py,
 benchmarks/results/ensemble.json): an ensemble costs 1.3-1.8x the CPU time per member-step of
 sequential runs (batched gathers and a working set B times larger), so on a CPU it is a
@@ -52,15 +52,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _kernels as K
 from . import _neighbors as nb
 from ._results import FATAL, RECOVERABLE, Code, SimulationError, describe
-from ._simulate import (CapacityWarning, ConvergenceWarning, LostWarning, count_pairs,
-                        make_chunk)
-from ._state import Kind, ParticleState, Params
+from ._driver import (CapacityWarning, ConvergenceWarning, LostWarning, MemberAxis, Tables,
+                      make_chunk, pad_members, regrow, size_tables, stack_lists, tree_take)
+from ._layout import SceneBatch, stack_scenes
+from ._state import tree_stack
+from ._state import (PARAM_FIELDS, Kind, ParticleState, Params, batch_size, stack_params)
 from ._step import make_step
 
-PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
 HISTORY_KEYS = ("time", "dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "lost",
                 "guarded", "rebuilt")
 
@@ -70,34 +70,6 @@ class MemberStoppedWarning(UserWarning):
 
 
 # -- building batches -----------------------------------------------------------------------
-def stack_params(params: Sequence[Params], dtype=None) -> Params:
-    """Stack a list of `Params` into one `Params` whose leaves have shape ``[B]``."""
-    params = list(params)
-    if not params:
-        raise ValueError("stack_params needs at least one Params")
-    for i, p in enumerate(params):
-        if not isinstance(p, Params):
-            raise TypeError(f"member {i} is a {type(p).__name__}, not jisph.Params")
-        if any(np.ndim(getattr(p, f)) != 0 for f in PARAM_FIELDS):
-            raise ValueError(f"member {i} is already batched; stack unbatched Params")
-    dtype = dtype or params[0].beta.dtype
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x, dtype) for x in xs]),
-                                  *params)
-
-
-def unstack_params(batch: Params) -> list:
-    """The inverse of `stack_params`: a list of unbatched `Params`."""
-    n = batch_size(batch)
-    return [jax.tree_util.tree_map(lambda a, i=i: a[i], batch) for i in range(n)]
-
-
-def batch_size(batch: Params) -> int:
-    shapes = {np.shape(getattr(batch, f)) for f in PARAM_FIELDS}
-    if len(shapes) != 1 or len(next(iter(shapes))) != 1:
-        raise ValueError(f"a Params batch has leaves of one shape [B]; got shapes {shapes}")
-    return next(iter(shapes))[0]
-
-
 def params_grid(base: Params, **axes) -> Params:
     """Cartesian product of parameter values around `base`, stacked as a batch.
 
@@ -212,80 +184,6 @@ class EnsembleResult:
 
 
 # -- the driver -----------------------------------------------------------------------------
-def _tree_stack(trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
-
-
-def _take(tree, i):
-    return jax.tree_util.tree_map(lambda a: a[i], tree)
-
-
-MEMBERS = "members"  # vmap axis name of the member axis (inside a shard, the local members)
-
-
-def _synced_update(update_fn, skin: float):
-    """A jax-md Dense-list update whose "rebuild?" decision is shared by the members of a
-    vmap over axis `MEMBERS`.
-
-    jax-md decides per list with ``lax.cond(any(|x - x_ref|² > (skin/2)²), rebuild, keep)``.
-    Under ``vmap`` that predicate is batched, so the cond becomes a select that evaluates the
-    rebuild for every member at every step (measured: 65 ms against a 48 ms step for 5k
-    particles on the 2-core CPU; benchmarks/ensemble.py). Here the members first agree (a psum
-    over the member axis, unbatched) whether any of them needs a rebuild; only then is jax-md's
-    update called, with the reference positions pushed out of reach so that it rebuilds. A
-    member may therefore rebuild earlier than it would alone: its list is still exact (a list
-    rebuilt at the current positions), only the order of its neighbours, and so the last bits
-    of its sums, can differ from a single run.
-    """
-    threshold_sq = (0.5 * skin) ** 2
-
-    def update(position, nbrs, **kwargs):
-        d2 = jnp.sum((position - nbrs.reference_position) ** 2, axis=-1)
-        need = jnp.any(d2 > threshold_sq).astype(jnp.int32)
-        need = jax.lax.psum(need, MEMBERS) > 0
-
-        def rebuild(nl):
-            far = dataclasses.replace(nl, reference_position=nl.reference_position + 1e30)
-            return update_fn(position, far, **kwargs)
-
-        return jax.lax.cond(need, rebuild, lambda nl: nl, nbrs)
-
-    return update
-
-
-def member_lists(spec, pos, live, min_capacity=0, min_cell_capacity=0) -> list:
-    """One jax-md list per member of the positions ``pos[B, N, 2]``, allocated on the host.
-
-    Only the members in `live` are allocated; the others (stopped, padding) never use their
-    list and get a live member's.
-    """
-    lists = {i: nb.allocate(spec, jnp.asarray(pos[i]), min_capacity=min_capacity,
-                            min_cell_capacity=min_cell_capacity) for i in live}
-    return [lists.get(i, lists[live[0]]) for i in range(len(pos))]
-
-
-def stack_lists(lists, n: int, sync_skin: Optional[float] = None):
-    """Stack per-member jax-md lists into one list pytree ``[B, ...]``, padded to common
-    capacities.
-
-    The static fields (update and cell-list functions, capacities) come from the first list;
-    the functions depend on the spec only. With `sync_skin` the update is `_synced_update`
-    (members rebuild together; to be called under a vmap with axis name `MEMBERS`).
-    """
-    k = max(int(nl.idx.shape[1]) for nl in lists)
-    cells = max(int(nl.cell_list_capacity) for nl in lists)
-    idx = [jnp.pad(nl.idx, ((0, 0), (0, k - nl.idx.shape[1])), constant_values=n)
-           for nl in lists]
-    update_fn = lists[0].update_fn
-    if sync_skin is not None:
-        update_fn = _synced_update(update_fn, sync_skin)
-    return dataclasses.replace(
-        lists[0], idx=jnp.stack(idx),
-        reference_position=jnp.stack([nl.reference_position for nl in lists]),
-        error=_tree_stack([nl.error for nl in lists]),
-        max_occupancy=k, cell_list_capacity=cells, update_fn=update_fn)
-
-
 def _describe_member(params: Params, i: int, varying: Sequence[str]) -> str:
     vals = ", ".join(f"{f} = {float(getattr(params, f)[i]):.6g}" for f in varying)
     return f"member {i}" + (f" ({vals})" if vals else "")
@@ -306,7 +204,7 @@ class Ensemble:
       stop_on_error: raise a member's `SimulationError` as soon as it stops (default: report
         it in the result and go on with the others).
       sync_rebuild: rebuild all members' neighbour lists together when any member needs it
-        (default; see `_synced_update`); False keeps jax-md's own per-list decision, which under
+        (default; see `_driver.synced_update`); False keeps jax-md's own per-list decision, which under
         vmap rebuilds every list at every step (bit-for-bit the single-run lists, much slower).
       pair_capacity_factor, solve, pair_capacity: as in `Simulation`.
     """
@@ -333,9 +231,8 @@ class Ensemble:
         self.stop_on_error = bool(stop_on_error)
         self.sync_rebuild = bool(sync_rebuild)
 
-        if devices is None:
-            devices = jax.local_devices() if len(jax.local_devices()) > 1 else None
-        self.devices = list(devices) if devices is not None else None
+        self.axis = MemberAxis(self.n, devices)
+        self.devices = self.axis.devices
         if self.devices is not None:
             mine = set(jax.local_devices())
             foreign = [d for d in self.devices if d not in mine]
@@ -345,14 +242,11 @@ class Ensemble:
                     "runs one slice of the batch per process on its local devices: "
                     "local, idx = process_slice(batch); simulate_batch(scene, local, t, "
                     "devices=jax.local_devices()) (docs/scaling.md)")
-        if self.devices is not None and len(self.devices) < 2:
-            self.devices = None
-        n_dev = len(self.devices) if self.devices else 1
-        self.n_padded = int(math.ceil(self.n / n_dev)) * n_dev
-        pad = self.n_padded - self.n
+        self.n_padded = self.axis.n_padded
+        pad = self.axis.pad
 
         if states is None:
-            states = _tree_stack([scene.state] * self.n)
+            states = tree_stack([scene.state] * self.n)
         if int(np.shape(states.time)[0]) != self.n:
             raise ValueError(f"states has {np.shape(states.time)[0]} members, params {self.n}")
         nb.check_fluid_rows(self.spec, states)
@@ -370,32 +264,22 @@ class Ensemble:
         self._compiled: dict = {}
 
         pos = np.asarray(self._state.position)
-        first = self._first_lists(pos)
-        if pair_capacity is None:
-            n_max = 0
-            for i in range(self.n):
-                h = float(self._params.h_over_dr[i]) * self.config.dr
-                n_max = max(n_max, count_pairs(np.asarray(first[i].idx), pos[i], K.SUPPORT * h))
-            pair_capacity = int(math.ceil(n_max * pair_capacity_factor)) + 2
-        self._nbrs = self._lists(pos, first=first)
-        self.pair_capacity = min(int(pair_capacity), self._nbrs.idx.shape[-1])
-        self.solids = self._solid_pairs(states, first)
-
-        if self.devices is not None:
-            from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-            self.mesh = Mesh(np.asarray(self.devices), ("batch",))
-            self.sharding = NamedSharding(self.mesh, PartitionSpec("batch"))
-        else:
-            self.mesh = self.sharding = None
+        member0 = tree_take(states, 0)
+        tables = size_tables(self.spec, self.config, pos,
+                             np.asarray(self._params.h_over_dr), live=self._live(),
+                             pair_factor=pair_capacity_factor, pair_capacity=pair_capacity,
+                             solid_state=member0 if self._shared_walls(states) else None)
+        self.capacities, self.solids = tables.capacities, tables.solids
+        self._nbrs = self._stack(tables.lists)
+        self.mesh, self.sharding = self.axis.mesh, self.axis.sharding
         self._place()
-        self._initial = (self._state, self._nbrs, self.pair_capacity, self.solids,
+        self._initial = (self._state, self._nbrs, self.capacities, self.solids,
                          self.stopped.copy())
 
     def reset(self):
         """Back to the initial states, keeping what was compiled (for repeated timings or a
         new sweep from t = 0): the next `advance` reuses the compiled chunk."""
-        self._state, self._nbrs, self.pair_capacity, self.solids, stopped = self._initial
+        self._state, self._nbrs, self.capacities, self.solids, stopped = self._initial
         self.stopped = stopped.copy()
         self.errors = [None] * self.n
         self.codes[:] = 0
@@ -422,48 +306,33 @@ class Ensemble:
 
     @staticmethod
     def _pad(tree, pad):
-        if pad == 0:
-            return tree
-        return jax.tree_util.tree_map(
-            lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]), tree)
+        return pad_members(tree, pad)
 
-    def _first_lists(self, pos, min_capacity=0, min_cell_capacity=0):
-        live = [i for i in range(self.n_padded) if not self.stopped[i]] or [0]
-        return member_lists(self.spec, pos, live, min_capacity, min_cell_capacity)
+    def _live(self) -> list:
+        return [i for i in range(self.n_padded) if not self.stopped[i]] or [0]
 
-    def _lists(self, pos, min_capacity=0, min_cell_capacity=0, first=None):
-        lists = first or self._first_lists(pos, min_capacity, min_cell_capacity)
-        return stack_lists(lists, int(pos.shape[1]), self.spec.skin if self.sync_rebuild
-                           else None)
+    def _stack(self, lists):
+        return stack_lists(lists, int(self._state.position.shape[1]),
+                           self.spec.skin if self.sync_rebuild else None)
 
     def _place(self):
-        if self.sharding is None:
-            return
-        put = lambda t: jax.device_put(t, self.sharding)
-        self._state, self._nbrs, self._params = put(self._state), put(self._nbrs), put(
-            self._params)
+        self._state, self._nbrs, self._params = self.axis.place(self._state, self._nbrs,
+                                                                self._params)
 
-    def _solid_pairs(self, states, first):
-        """The static solid-solid pairs shared by every member (`_neighbors.SolidPairs`), or
-        None where the members' walls differ or the scene does not order fluid first."""
-        if not self.config.uses_static_solid_pairs:
-            return None
+    def _shared_walls(self, states) -> bool:
+        """Whether the members share their walls (then their static solid-solid pairs,
+        `_neighbors.SolidPairs`, are found once for all)."""
         x, kind = np.asarray(states.position), np.asarray(states.kind)
         solid = kind[0] != int(Kind.FLUID)
-        if not (np.all(kind == kind[0]) and np.all(x[:, solid] == x[0, solid])):
-            return None
-        member = jax.tree_util.tree_map(lambda a: a[0], states)
-        h = float(np.max(np.asarray(self._params.h_over_dr)[: self.n])) * self.config.dr
-        # fluid slots: the most any member needs now
-        return nb.solid_pairs(self.spec, member, K.SUPPORT * h, self.config.dr,
-                              idx=[first[i].idx for i in range(self.n)],
-                              moving=self.config.moving_mask(member.n))
+        return bool(np.all(kind == kind[0]) and np.all(x[:, solid] == x[0, solid]))
+
+    @property
+    def pair_capacity(self) -> int:
+        return self.capacities.pairs
 
     # -- compilation --------------------------------------------------------------------------
     def _key(self):
-        return (int(self._nbrs.idx.shape[-1]), int(self._nbrs.cell_list_capacity),
-                int(self.pair_capacity),
-                None if self.solids is None else self.solids.capacities)
+        return self.capacities.key
 
     def _chunk(self):
         key = self._key()
@@ -471,52 +340,27 @@ class Ensemble:
             step = make_step(self.config, self.spec, self.pair_capacity, solve=self.solve,
                              solids=self.solids)
             chunk = make_chunk(step, self.chunk_steps)
-            batched = jax.vmap(chunk, in_axes=(0, 0, 0, 0), axis_name=MEMBERS)
 
             def counted(state, nbrs, params, t_target):
                 self.trace_count += 1  # runs at trace time only
-                return batched(state, nbrs, params, t_target)
+                return chunk(state, nbrs, params, t_target)
 
-            if self.mesh is None:
-                self._compiled[key] = jax.jit(counted)
-            else:
-                from jax.sharding import PartitionSpec as P
-
-                spec = P("batch")
-                # check_vma=False: lax.custom_linear_solve (the CG) fails shard_map's
-                # varying-axes check on its closed-over operator (jax 0.10); every value here
-                # is per member, so no replication check is needed
-                sharded = jax.shard_map(counted, mesh=self.mesh, in_specs=spec,
-                                        out_specs=spec, check_vma=False)
-                self._compiled[key] = jax.jit(sharded, out_shardings=self.sharding)
+            self._compiled[key] = self.axis.map(counted)
         return self._compiled[key]
 
     # -- recovery -----------------------------------------------------------------------------
-    def _grow_pairs(self):
-        """The 2h pair tables (fluid rows, and the solid rows' fluid slots) by `GROWTH`."""
-        self.pair_capacity = int(math.ceil(self.pair_capacity * nb.GROWTH))
-        if self.solids is not None:
-            self.solids = self.solids.grown()
-
     def _grow(self, codes, members, state, nbrs):
+        if len(self.reallocations) >= nb.MAX_REALLOCATIONS * 4:
+            for i in members:
+                self._stop(int(i), int(codes[i]), state, "too many reallocations")
+            return
         code = int(np.bitwise_or.reduce(codes[members])) & int(RECOVERABLE)
         before = self._key()
-        k, cells = before[0], before[1]
-        pos = np.asarray(state.position)
-        if code & (Code.NEIGHBOR_OVERFLOW | Code.CELL_OVERFLOW):
-            min_k = int(math.ceil(k * nb.GROWTH)) if code & Code.NEIGHBOR_OVERFLOW else k
-            min_c = int(math.ceil(cells * nb.GROWTH)) if code & Code.CELL_OVERFLOW else cells
-            if code & Code.PAIR_OVERFLOW:
-                self._grow_pairs()
-                min_k = max(min_k, self.pair_capacity)
-            self._nbrs = self._lists(pos, min_capacity=min_k, min_cell_capacity=min_c)
-        else:  # only the pair table: every member's list is still valid at its state
-            self._grow_pairs()
-            if self.pair_capacity > k:
-                self._nbrs = self._lists(pos, min_capacity=self.pair_capacity,
-                                         min_cell_capacity=cells)
-            else:
-                self._nbrs = nbrs
+        grown = regrow(self.spec, Tables(None, self.capacities, self.solids), code,
+                       np.asarray(state.position), live=self._live())
+        self.capacities, self.solids = grown.capacities, grown.solids
+        # only the pair table grew: every member's list is still valid at its state
+        self._nbrs = nbrs if grown.lists is None else self._stack(grown.lists)
         after = self._key()
         steps = np.asarray(state.step)[members]
         self.reallocations.append(dict(members=[int(i) for i in members],
@@ -624,7 +468,7 @@ class Ensemble:
 
     def _stop(self, i, code, new, detail=""):
         who = _describe_member(self.params, i, self.varying)
-        state = _take(new, i)
+        state = tree_take(new, i)
         err = SimulationError(code, int(state.step), float(state.time), state,
                               "; ".join(x for x in (who, detail) if x))
         self.errors[i] = err
@@ -691,9 +535,7 @@ def simulate_batch(scene, params_batch=None, t_end: float = None, *, chunk_steps
     if t_end is None:
         raise ValueError("simulate_batch needs t_end (s)")
     if isinstance(scene, (list, tuple)) or hasattr(scene, "scenes"):
-        # several experiments: one padded layout (`_experiments.stack_scenes`)
-        from ._experiments import SceneBatch, stack_scenes
-
+        # several experiments: one padded layout (`_layout.stack_scenes`)
         batch = scene if isinstance(scene, SceneBatch) else stack_scenes(scene)
         if states is not None:
             raise ValueError("simulate_batch over several experiments takes the states of "
@@ -706,7 +548,7 @@ def simulate_batch(scene, params_batch=None, t_end: float = None, *, chunk_steps
                              "experiments")
         states = batch.state
         scene = dataclasses.replace(batch.scenes[0], spec=batch.spec,
-                                    state=_take(batch.state, 0))
+                                    state=tree_take(batch.state, 0))
     elif params_batch is None:
         raise ValueError("simulate_batch of one scene needs params_batch (a Params batch or a "
                          "list of Params)")

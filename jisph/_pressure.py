@@ -252,11 +252,13 @@ jax.tree_util.register_dataclass(
     SolveInfo, data_fields=["iterations", "residual", "converged"], meta_fields=[])
 
 
-def _pcg(matvec, b, x0, precond, rtol, maxiter):
+def _pcg(matvec, b, x0, precond, rtol, maxiter, guard: bool = False):
     """Preconditioned CG in a while_loop; reports iterations and the true residual.
 
     Differs from jax.scipy.sparse.linalg.cg in that it returns the iteration count and the
     residual ||b − A x|| / ||b|| recomputed from scratch at the end (not the recursive one).
+    `guard`: start from `x0` only where it beats zero (‖b − A x0‖ < ‖b‖), else from 0
+    (`make_cg_solve`); costs no extra mat-vec.
     """
     dot = lambda u, v: jnp.sum(u * v)  # noqa: E731
     bnorm = jnp.sqrt(dot(b, b))
@@ -266,6 +268,10 @@ def _pcg(matvec, b, x0, precond, rtol, maxiter):
     margin = 0.5 if b.dtype == jnp.float32 else 1.0
     tol2 = (margin * rtol * bnorm) ** 2
     r0 = b - matvec(x0)
+    if guard:
+        better = dot(r0, r0) < dot(b, b)
+        x0 = jnp.where(better, x0, jnp.zeros_like(x0))
+        r0 = jnp.where(better, r0, b)
     z0 = precond(r0)
     state0 = (x0, r0, z0, dot(r0, z0), jnp.asarray(0, jnp.int32))
 
@@ -312,19 +318,26 @@ def preconditioner(system):
 
 
 def make_cg_solve(rtol: float, maxiter: int):
-    """Matrix-free PCG, differentiated implicitly by `lax.custom_linear_solve`.
+    """Matrix-free PCG, differentiated implicitly by `lax.custom_linear_solve`: the one solve
+    factory of every driver (run, ensemble, rollout). Returns ``solve(system, b, x0) -> (x,
+    SolveInfo)``.
 
-    The forward solve starts from ``x0`` (the previous pressure); the transposed solve used by
-    reverse mode starts from zero. (With ``symmetric=True`` jax would reuse the warm-started
-    forward solve for the adjoint, whose right-hand side is a tiny cotangent: the gradient then
-    comes out wrong; TRAPS.md.) Returns ``solve(system, b, x0) -> (x, SolveInfo)``.
+    The forward solve starts from ``x0`` (the previous pressure) where that beats zero
+    (‖b − A x0‖ < ‖b‖), else from zero. `lax.custom_linear_solve` calls the forward solve also
+    for the tangent systems of forward mode (`jax.jvp`, `jax.jacfwd`), whose right-hand side
+    has another scale than the pressure; started from the previous pressure, a zero tangent
+    right-hand side then ran CG to `maxiter` towards a zero residual and gave 0/0 = NaN
+    (measured). The guard makes a zero right-hand side cost no iteration. The transposed solve
+    used by reverse mode starts from zero. (With ``symmetric=True`` jax would reuse the
+    warm-started forward solve for the adjoint, whose right-hand side is a tiny cotangent: the
+    gradient then comes out wrong; TRAPS.md.)
     """
 
     def solve(system: PPESystem, b, x0):
         precond = preconditioner(lax.stop_gradient(system))
 
         def fwd(matvec, rhs):
-            return _pcg(matvec, rhs, lax.stop_gradient(x0), precond, rtol, maxiter)
+            return _pcg(matvec, rhs, lax.stop_gradient(x0), precond, rtol, maxiter, guard=True)
 
         def adj(matvec, rhs):
             return _pcg(matvec, rhs, jnp.zeros_like(rhs), precond, rtol, maxiter)

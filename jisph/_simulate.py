@@ -25,75 +25,15 @@ from typing import Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
-from . import _kernels as K
 from . import _neighbors as nb
+from ._driver import (CapacityWarning, ConvergenceWarning, GuardWarning, LostWarning,
+                      Tables, make_chunk, regrow, size_tables)
 from ._results import FATAL, RECOVERABLE, Code, SimulationError, describe
 from ._state import ParticleState, Params
 from ._step import SceneConfig, StepInfo, make_step
 
-STOP = int(RECOVERABLE | FATAL)
-
-
-class CapacityWarning(UserWarning):
-    """A neighbour/cell/pair table overflowed and was grown; the affected steps were rerun."""
-
-
-class ConvergenceWarning(UserWarning):
-    """A pressure solve stopped at its iteration limit."""
-
-
-class GuardWarning(UserWarning):
-    """Fluid particles crossed the bed surface or an end-wall face and were put back."""
-
-
-class LostWarning(UserWarning):
-    """Fluid particles left the domain box and were removed (and counted)."""
-
-
-def make_chunk(step, n_steps: int, remat: bool = False):
-    """Scan `step` over at most `n_steps` steps towards ``t_target``.
-
-    Returns ``chunk(state, nbrs, params, t_target) -> (state, nbrs, code, StepInfo[n_steps])``.
-    """
-    if remat:
-        step = jax.checkpoint(step)
-
-    def chunk(state, nbrs, params, t_target):
-        dtype = state.time.dtype
-        tiny = 16 * jnp.finfo(dtype).eps * jnp.maximum(1.0, jnp.abs(t_target))
-        zero = StepInfo(jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
-                        jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
-                        jnp.zeros((), jnp.int32), jnp.asarray(False), jnp.asarray(False),
-                        jnp.asarray(False))
-
-        def run(carry):
-            (new, nl, code), info = step(carry, params, t_target)
-            bad = (code & STOP) != 0
-            kept = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), carry[0], new)
-            info = dataclasses.replace(info, taken=info.taken & ~bad,
-                                       rejected=info.rejected & ~bad)
-            return (kept, nl, code), info
-
-        def body(carry, _):
-            st, _, code = carry
-            go = ((code & STOP) == 0) & (t_target - st.time > tiny)
-            return lax.cond(go, run, lambda c: (c, zero), carry)
-
-        (state, nbrs, code), infos = lax.scan(
-            body, (state, nbrs, jnp.asarray(0, jnp.int32)), None, length=n_steps)
-        return state, nbrs, code, infos
-
-    return chunk
-
-
-def count_pairs(idx: np.ndarray, position: np.ndarray, radius: float) -> int:
-    """Largest number of neighbours inside `radius` of any particle (host, from a list)."""
-    n = len(position)
-    j = np.minimum(idx, n - 1)
-    d2 = np.sum((position[:, None, :] - position[j]) ** 2, axis=-1)
-    return int(np.max(np.sum((idx < n) & (d2 < radius * radius), axis=1)))
+__all__ = ["Simulation", "CapacityWarning", "ConvergenceWarning", "GuardWarning", "LostWarning"]
 
 
 class Simulation:
@@ -125,26 +65,17 @@ class Simulation:
         self.state = state
         self.chunk_steps = int(chunk_steps)
         self.solve = solve
-        self.nbrs = nb.allocate(spec, state.position)
+        self.tables = size_tables(spec, config, np.asarray(state.position)[None],
+                                  [float(params.h_over_dr)], pair_factor=pair_capacity_factor,
+                                  pair_capacity=pair_capacity, solid_state=state)
         if neighbor_capacity is not None and neighbor_capacity < self.nbrs.idx.shape[1]:
             # testing aid: start with too few slots; the first update rebuilds and overflows
-            import dataclasses as _dc
-
             k = int(neighbor_capacity)
-            self.nbrs = _dc.replace(self.nbrs, idx=self.nbrs.idx[:, :k], max_occupancy=k,
-                                    reference_position=self.nbrs.reference_position + 1e3)
-        if pair_capacity is None:
-            h = float(params.h_over_dr) * config.dr
-            n_max = count_pairs(np.asarray(self.nbrs.idx), np.asarray(state.position),
-                                K.SUPPORT * h)
-            pair_capacity = int(math.ceil(n_max * pair_capacity_factor)) + 2
-        self.pair_capacity = min(int(pair_capacity), self.nbrs.idx.shape[1])
-        # walls and dummies never move: their mutual pairs are found once
-        self.solids = None
-        if config.uses_static_solid_pairs:
-            self.solids = nb.solid_pairs(spec, state, K.SUPPORT * float(params.h_over_dr)
-                                         * config.dr, config.dr, idx=self.nbrs.idx,
-                                         moving=config.moving_mask(state.n))
+            short = dataclasses.replace(self.nbrs, idx=self.nbrs.idx[:, :k], max_occupancy=k,
+                                        reference_position=self.nbrs.reference_position + 1e3)
+            self.tables = Tables([short], dataclasses.replace(
+                self.tables.capacities, neighbours=k,
+                pairs=min(self.tables.capacities.pairs, k)), self.tables.solids)
         self.trace_count = 0
         self.reallocations: list = []
         self.cg_failures = 0
@@ -155,10 +86,29 @@ class Simulation:
         self.wall_time = 0.0
         self._compiled: dict = {}
 
+    # -- tables -------------------------------------------------------------------------------
+    @property
+    def nbrs(self):
+        """The jax-md neighbour list the next chunk starts from."""
+        return self.tables.lists[0]
+
+    @nbrs.setter
+    def nbrs(self, value):
+        caps = dataclasses.replace(self.tables.capacities, neighbours=int(value.idx.shape[1]),
+                                   cells=int(value.cell_list_capacity))
+        self.tables = Tables([value], caps, self.tables.solids)
+
+    @property
+    def pair_capacity(self) -> int:
+        return self.tables.capacities.pairs
+
+    @property
+    def solids(self):
+        return self.tables.solids
+
     # -- compilation --------------------------------------------------------------------------
     def _key(self):
-        return (self.nbrs.idx.shape[1], self.nbrs.cell_list_capacity, self.pair_capacity,
-                None if self.solids is None else self.solids.capacities)
+        return self.tables.capacities.key
 
     def _chunk(self) -> Callable:
         key = self._key()
@@ -180,16 +130,7 @@ class Simulation:
                                   "too many reallocations")
         before = self._key()
         # the list held at the chunk start is still valid when only the pair table overflowed
-        if code & (Code.NEIGHBOR_OVERFLOW | Code.CELL_OVERFLOW):
-            self.nbrs = nb.grown(self.spec, self.nbrs, state.position, code)
-        if code & Code.PAIR_OVERFLOW:  # the fluid rows' table or the solid rows' one
-            self.pair_capacity = int(math.ceil(self.pair_capacity * nb.GROWTH))
-            if self.solids is not None:
-                self.solids = self.solids.grown()
-            if self.pair_capacity > self.nbrs.idx.shape[1]:
-                self.nbrs = nb.allocate(self.spec, state.position,
-                                        min_capacity=self.pair_capacity,
-                                        min_cell_capacity=self.nbrs.cell_list_capacity)
+        self.tables = regrow(self.spec, self.tables, code, np.asarray(state.position)[None])
         after = self._key()
         self.reallocations.append(dict(step=int(state.step), time=float(state.time),
                                        code=Code(code & int(RECOVERABLE)).name, before=before,

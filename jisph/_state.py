@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
@@ -185,3 +187,40 @@ def _check_positive(name, v):
 def _check_range(name, v, lo, hi):
     if not lo < float(v) < hi:
         raise ValueError(f"Params.{name} must lie in ({lo}, {hi}), got {v!r}")
+
+
+# -- batches of members (ensembles, several experiments) ------------------------------------
+PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
+
+
+def tree_stack(trees):
+    """Stack pytrees of equal structure along a new leading (member) axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def stack_params(params: Sequence[Params], dtype=None) -> Params:
+    """Stack a list of `Params` into one `Params` whose leaves have shape ``[B]``."""
+    params = list(params)
+    if not params:
+        raise ValueError("stack_params needs at least one Params")
+    for i, p in enumerate(params):
+        if not isinstance(p, Params):
+            raise TypeError(f"member {i} is a {type(p).__name__}, not jisph.Params")
+        if any(np.ndim(getattr(p, f)) != 0 for f in PARAM_FIELDS):
+            raise ValueError(f"member {i} is already batched; stack unbatched Params")
+    dtype = dtype or params[0].beta.dtype
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x, dtype) for x in xs]),
+                                  *params)
+
+
+def unstack_params(batch: Params) -> list:
+    """The inverse of `stack_params`: a list of unbatched `Params`."""
+    n = batch_size(batch)
+    return [jax.tree_util.tree_map(lambda a, i=i: a[i], batch) for i in range(n)]
+
+
+def batch_size(batch: Params) -> int:
+    shapes = {np.shape(getattr(batch, f)) for f in PARAM_FIELDS}
+    if len(shapes) != 1 or len(next(iter(shapes))) != 1:
+        raise ValueError(f"a Params batch has leaves of one shape [B]; got shapes {shapes}")
+    return next(iter(shapes))[0]

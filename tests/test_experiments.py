@@ -15,7 +15,7 @@ import pytest
 
 import jisph
 from jisph import _calibrate as C
-from jisph._experiments import stack_scenes
+from jisph._layout import stack_scenes
 from jisph._scenes import list_cutoff
 from conftest import run_on_two_host_devices
 

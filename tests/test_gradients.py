@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 import jisph
-from jisph._simulate import make_chunk
+from jisph._driver import make_chunk
 
 
 @pytest.fixture(scope="module")

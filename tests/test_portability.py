@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import pytest
 
 import jisph
-from jisph._simulate import make_chunk
+from jisph._driver import make_chunk
 
 HOST = re.compile(r"callback|infeed|outfeed|send|recv|host", re.IGNORECASE)
 
