@@ -172,6 +172,16 @@ def _save(fig, path):
     tmp.replace(path)
 
 
+def _finish(fig, out: pathlib.Path, name: str, written: list):
+    """Lay out, save (atomically) and close a figure; note its name."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    _save(fig, out / name)
+    plt.close(fig)
+    written.append(name)
+
+
 def plot_result(result, out: pathlib.Path, comparisons=None) -> list:
     """Gauge series, profiles (data overlaid) and pressure snapshots as PNG (Agg)."""
     import matplotlib
@@ -204,10 +214,7 @@ def plot_result(result, out: pathlib.Path, comparisons=None) -> list:
         axes[-1, 0].set_xlabel(tl)
         axes[0, 0].legend(loc="upper right")
         axes[0, 0].set_title(f"{c.name}: level at the gauges (dr = {c.dr:g} m)")
-        fig.tight_layout()
-        _save(fig, out / "gauges.png")
-        plt.close(fig)
-        written.append("gauges.png")
+        _finish(fig, out, "gauges.png", written)
     prof = result.profiles
     if prof:
         fig, axes = plt.subplots(len(prof), 1, sharex=True, squeeze=False,
@@ -226,10 +233,7 @@ def plot_result(result, out: pathlib.Path, comparisons=None) -> list:
         axes[-1, 0].set_xlabel(xl)
         axes[0, 0].legend(loc="upper right", fontsize=7)
         axes[0, 0].set_title(f"{c.name}: level profiles (dr = {c.dr:g} m)")
-        fig.tight_layout()
-        _save(fig, out / "profiles.png")
-        plt.close(fig)
-        written.append("profiles.png")
+        _finish(fig, out, "profiles.png", written)
     for cmp in comparisons:
         if cmp["kind"] == "front" and cmp["n"]:
             fig, ax = plt.subplots(figsize=(6, 4))
@@ -240,10 +244,7 @@ def plot_result(result, out: pathlib.Path, comparisons=None) -> list:
             ax.set_ylabel("front from the back wall (m)")
             ax.set_title(f"front: mean eq.(22) error {100 * cmp['mean']:.1f} %")
             ax.legend()
-            fig.tight_layout()
-            _save(fig, out / "front.png")
-            plt.close(fig)
-            written.append("front.png")
+            _finish(fig, out, "front.png", written)
     for cmp in comparisons:
         if cmp["kind"] == "pressure" and cmp["n"]:
             ph, big_h, k = c["physics"], cmp["H"], cmp["probe"]
