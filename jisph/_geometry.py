@@ -15,11 +15,70 @@ at y = 0 has its wall line at y = −dr/2 and its first fluid row at y = +dr/2.
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
 from typing import Optional
 
 import numpy as np
 
 N_LAYERS = 3  # one wall line + two dummy lines
+
+# Memory of a run per particle: the peak resident memory of still-tank runs (CPU, float64,
+# the default scheme, a few steps) grows by 6.7 kB per particle from 82,658 to 325,298
+# particles (1.37 -> 3.01 GB; 4.8 kB/particle from 21,338 to 82,658).
+BYTES_PER_PARTICLE = 7_000
+MAX_PARTICLES = 2**31 - 1  # particle indices are int32 (neighbour lists, pair tables)
+
+
+def machine_memory() -> Optional[int]:
+    """Physical memory of this machine in bytes (``os.sysconf``), or None where unknown."""
+    try:
+        n = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+    return int(n) if n > 0 else None
+
+
+def _bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB", "ZiB"):
+        if n < 1024 or unit == "ZiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+
+
+def check_size(fluid_area: float, wall_length: float, dr: float, what: str = "dr",
+               memory: Optional[int] = None) -> int:
+    """Refuse, before anything is allocated, a resolution whose particles would not fit.
+
+    The count is estimated from the extent: ``fluid_area / dr²`` fluid particles and
+    ``N_LAYERS · wall_length / dr`` wall and dummy particles (`wall_length`: the solid
+    polylines' total length). It must stay below `MAX_PARTICLES` and its memory
+    (`BYTES_PER_PARTICLE` each) below the machine's (`machine_memory`, or `memory`).
+    Returns the estimate; raises ValueError naming `what` = dr, the count, the memory it would
+    take and the coarsest dr that fits.
+    """
+    n_fluid = fluid_area / dr**2
+    n_wall = N_LAYERS * wall_length / dr
+    n = n_fluid + n_wall
+    memory = machine_memory() if memory is None else memory
+    cap = MAX_PARTICLES if memory is None else min(MAX_PARTICLES, memory / BYTES_PER_PARTICLE)
+    if not n > cap:
+        return int(n)
+    a, b = fluid_area, N_LAYERS * wall_length  # n(dr) = a / dr² + b / dr = cap
+    dr_min = (b + math.sqrt(b * b + 4 * a * cap)) / (2 * cap)
+    need = n * BYTES_PER_PARTICLE
+    limit = (f"{_bytes(need)} of memory at about {BYTES_PER_PARTICLE // 1000} kB each; this "
+             f"machine has {_bytes(memory)}" if memory is not None and need > memory else
+             f"more than the {MAX_PARTICLES} particles that int32 indices count "
+             f"({_bytes(need)} of memory)")
+    raise ValueError(f"{what} = {dr:g}: about {n:.3g} particles ({n_fluid:.3g} fluid, "
+                     f"{n_wall:.3g} wall and dummy), which would take {limit}; allowed: "
+                     f"{what} >= {dr_min:.3g} m for this geometry")
+
+
+def polyline_length(poly) -> float:
+    """Total length of a polyline ``[K, 2]``."""
+    return float(np.sum(np.hypot(*np.diff(np.asarray(poly, float), axis=0).T)))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -111,6 +111,7 @@ def still_tank(length=1.0, depth=0.5, dr=0.02, wall_height=None, params=None,
     params = _params(params, depth, config.jdtype)
     wall_height = depth * 1.2 if wall_height is None else wall_height
     poly = geo.tank(length, wall_height, dr)
+    geo.check_size(length * depth, geo.polyline_length(poly), dr)
     fluid = geo.lattice_block(0.0, length, 0.0, depth, dr)
     g = geo.build([poly], geo.clear_of_walls(fluid, [poly], dr), dr)
     spec = neighbor_spec(g, params, config, headroom=0.5 * depth)
@@ -126,6 +127,7 @@ def column_collapse(a=0.1, height_ratio=2.0, tank_length=None, dr=0.005, params=
     params = _params(params, height, config.jdtype)
     tank_length = 8.0 * a if tank_length is None else tank_length
     poly = geo.tank(tank_length, 1.2 * height, dr)
+    geo.check_size(a * height, geo.polyline_length(poly), dr)
     fluid = geo.lattice_block(0.0, a, 0.0, height, dr)
     g = geo.build([poly], geo.clear_of_walls(fluid, [poly], dr), dr)
     spec = neighbor_spec(g, params, config, headroom=2.0 * height)
@@ -284,6 +286,12 @@ def channel_scene(case) -> Scene:
         if b["x0"] < a["x1"] - 1e-12:
             raise CaseError(f"{case.path}: geometry.fluid blocks overlap at x = "
                             f"[{b['x0']}, {a['x1']}]")
+    walls = geo.polyline_length(bed) + (2.0 * g["gate"]["height"] if g["gate"] else 0.0)
+    try:  # before any lattice is allocated (a tiny dr would not fit in memory)
+        geo.check_size(sum((f["x1"] - f["x0"]) * f["level"] for f in g["fluid"]), walls, dr,
+                       "resolution.dr")
+    except ValueError as e:
+        raise CaseError(f"{case.path}: {e}") from None
     pts, lattice = [], g["walls"] == "lattice"
     gate = _gate_polyline(case, bed) if g["gate"] else None
     removed = 0

@@ -37,10 +37,46 @@ def test_no_case_file_sets_a_numerical_scheme_key():
         assert load_case(path.stem).build().config.scheme == jisph.get_scheme("flood")
 
 
-def test_all_the_cases_are_there():
-    assert set(CASES) == {"ozmen_cagatay_2014", "soares_frazao_2002", "koshizuka_1995",
-                          "martin_moyce_1952", "still_tank", "spheric_test5", "stoker_1957",
-                          "cadam_bump", "buchner_2002"}
+def test_every_case_is_documented_and_every_data_file_used():
+    """Each case has a description and a row in cases/README.md, and each file in cases/data
+    is the data of some case (none orphaned, none missing: `load_case` checks they exist)."""
+    from jisph._cases import CASES_DIR, DATA_DIR
+
+    readme = (CASES_DIR / "README.md").read_text()
+    used = set()
+    for name, description in available_cases().items():
+        assert description.strip(), name
+        assert f"| `{name}.toml` |" in readme, name
+        used |= {d["file"] for d in load_case(name)["outputs"]["data"]}
+    assert used == {p.name for p in DATA_DIR.glob("*.csv")}
+
+
+def test_a_resolution_that_does_not_fit_is_refused_before_allocating():
+    """The particle count is estimated from the extent (within 3 % of the built scenes' at
+    the cases' dr); over the machine's memory or the int32 index range it is refused with the
+    count, the memory and the coarsest dr that fits, which itself passes."""
+    gib = 1 << 30
+    # 1e8 + 3 * 4 / 1e-4 particles, 7 kB each: 653 GiB; n(dr) = 64 GiB / 7 kB at 0.32 mm
+    with pytest.raises(ValueError, match=r"dr = 0\.0001: about 1e\+08 particles \(1e\+08 "
+                       r"fluid, 1\.2e\+05 wall and dummy\), which would take 653 GiB of "
+                       r"memory at about 7 kB each; this machine has 64 GiB; allowed: dr >= "
+                       r"0\.00032 m for this geometry") as e:
+        geo.check_size(1.0, 4.0, 1e-4, memory=64 * gib)
+    dr_min = float(str(e.value).rsplit(">= ", 1)[1].split()[0])
+    assert geo.check_size(1.0, 4.0, dr_min * 1.01, memory=64 * gib) * geo.BYTES_PER_PARTICLE \
+        < 64 * gib
+    with pytest.raises(ValueError, match="int32 indices"):
+        geo.check_size(1.0, 4.0, 1e-5, memory=1 << 60)
+    for name in CASES:  # the cases' own resolutions fit a 4 GiB machine
+        case = load_case(name)
+        g = case["geometry"]
+        area = sum((f["x1"] - f["x0"]) * f["level"] for f in g["fluid"])
+        assert geo.check_size(area, 10.0, case.dr, memory=4 * gib) < 4 * gib / 7000, name
+    with pytest.raises(CaseError, match=r"still_tank.toml: resolution.dr = 1e-09: about 5e\+17 "
+                       "particles"):
+        load_case("still_tank", dr=1e-9).build()
+    with pytest.raises(ValueError, match="particles"):
+        jisph.column_collapse(dr=1e-8)
 
 
 @pytest.fixture(scope="module", params=CASES)

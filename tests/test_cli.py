@@ -69,6 +69,22 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, message):
     assert not out.exists()
 
 
+def test_a_resolution_beyond_the_memory_is_refused(tmp_path):
+    """dr = 1e-9 in the 1 m x 0.5 m tank (5e17 particles) is refused before anything is
+    allocated: exit 2, one line with the particle count, the memory and the dr allowed."""
+    import re
+
+    out = tmp_path / "o"
+    r = jisph("run", "still_tank", "--set", "resolution.dr=1e-9", "--out", str(out), "--quiet")
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert re.search(r"still_tank\.toml: resolution\.dr = 1e-09: about 5e\+17 particles "
+                     r"\(5e\+17 fluid, .* wall and dummy\), which would take 2\.96 ZiB of "
+                     r"memory at about 7 kB each; this machine has [0-9.]+ [KMGTPE]iB; allowed: "
+                     r"resolution\.dr >= [0-9.e-]+ m", r.stderr), r.stderr
+    assert not out.exists()
+
+
 @pytest.mark.slow  # a vmapped sweep through the CLI, about 35 s (ensembles: test_ensemble)
 def test_sweep_runs_members_in_one_compile(tmp_path):
     out = tmp_path / "sw"
