@@ -47,11 +47,14 @@ def test_jittered_still_tank_relaxes(jitter):
 
 
 def test_float32_follows_float64():
-    """The collapse to 0.1 s in float32 and float64: fronts within 1e-3 a (measured 3e-7 a)."""
+    """The collapse to 0.1 s in float32 and float64: fronts within 1e-5 a. Measured 2.8e-7 a
+    (3.4e-7 in benchmarks/results/stress_quick.json), a few float32 roundings of the front at
+    2.38 a (eps 1.2e-7); the bound leaves 30x for other CPUs and XLA versions. The runs part
+    later (3.6e-3 a at 0.3 s, benchmarks/results/stress.json), so the bound holds for 0.1 s."""
     r = stress.dtype_compare(t_end=0.1)
     for k in ("float32", "float64"):
         _sound(r[k])
-    assert r["front_difference_over_a"] < 1e-3
+    assert r["front_difference_over_a"] < 1e-5
 
 
 def test_too_large_a_step_is_rejected_and_the_run_goes_on():
