@@ -68,6 +68,11 @@ def _read(path: pathlib.Path) -> dict:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise CaseError(f"{path}: not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise CaseError(f"{path}: not valid TOML: not UTF-8 text (byte {e.start}: "
+                        f"{e.object[e.start:e.start + 1]!r})") from None
+    except OSError as e:
+        raise CaseError(f"{path}: cannot be read: {e.strerror or e}") from None
 
 
 def _type_name(t) -> str:

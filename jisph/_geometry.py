@@ -57,7 +57,7 @@ def check_size(fluid_area: float, wall_length: float, dr: float, what: str = "dr
     Returns the estimate; raises ValueError naming `what` = dr, the count, the memory it would
     take and the coarsest dr that fits.
     """
-    n_fluid = fluid_area / dr**2
+    n_fluid = fluid_area / dr / dr  # not / dr**2: that underflows to 0 for dr < 1e-162
     n_wall = N_LAYERS * wall_length / dr
     n = n_fluid + n_wall
     memory = machine_memory() if memory is None else memory
