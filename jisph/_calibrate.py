@@ -14,13 +14,13 @@ Three layers, each usable on its own:
        L(β, μ) = (1/Σw) Σ_p w_p (level(x_p, t_p; β, μ) − y_p)²      (m²; w_p = 1 by default),
 
    and the reported misfit is its root, the RMS level error in m. It is minimised over
-   unconstrained variables θ: a parameter with bounds (lo, hi) is lo + (hi − lo)·sigmoid(θ)
-   (β: (0.5, 0.99), the flood scheme's 0.7 and the paper's range 0.8-0.99), one with (lo, ∞)
-   is lo + exp(θ) (μ: (0, ∞), so μ = exp(θ) > 0). Optimisers: an optax loop (default `optax.adam`, reverse-mode gradient
-   through the checkpointed rollout), or ``optimizer="gauss-newton"``: Levenberg-Marquardt
-   on the residuals with a forward-mode Jacobian (one tangent per parameter; memory does not
-   grow with the number of steps). With two parameters the latter needs far fewer rollouts
-   (measured on the twin experiment of the tests: 8 evaluations to round-off, where Adam at
+   unconstrained variables θ: a parameter with bounds (lo, hi) is lo + (hi − lo)·sigmoid(θ) (β:
+   (0.5, 0.99), the flood scheme's 0.7 and the paper's range 0.8-0.99), one with (lo, ∞) is lo +
+   exp(θ) (μ: (0, ∞), so μ = exp(θ) > 0). Optimisers: an optax loop (default `optax.adam`,
+   reverse-mode gradient through the checkpointed rollout), or ``optimizer="gauss-newton"``:
+   Levenberg-Marquardt on the residuals with a forward-mode Jacobian (one tangent per parameter;
+   memory does not grow with the number of steps). With two parameters the latter needs far fewer
+   rollouts (measured on the twin experiment of the tests: 8 evaluations to round-off, where Adam at
    lr = 0.1 is not within the tolerance after 40; benchmarks/results/identifiability.json).
 
 Limits (measured). The gradients are exact for the discrete model (central differences agree

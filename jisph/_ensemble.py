@@ -204,8 +204,9 @@ class Ensemble:
       stop_on_error: raise a member's `SimulationError` as soon as it stops (default: report
         it in the result and go on with the others).
       sync_rebuild: rebuild all members' neighbour lists together when any member needs it
-        (default; see `_driver.synced_update`); False keeps jax-md's own per-list decision, which under
-        vmap rebuilds every list at every step (bit-for-bit the single-run lists, much slower).
+        (default; see `_driver.synced_update`); False keeps jax-md's own per-list decision,
+        which under vmap rebuilds every list at every step (bit-for-bit the single-run lists,
+        much slower).
       pair_capacity_factor, solve, pair_capacity: as in `Simulation`.
     """
 
