@@ -58,7 +58,8 @@ from ._driver import (CapacityWarning, ConvergenceWarning, LostWarning, MemberAx
                       make_chunk, pad_members, regrow, size_tables, stack_lists, tree_take)
 from ._layout import SceneBatch, stack_scenes
 from ._state import tree_stack
-from ._state import (PARAM_FIELDS, Kind, ParticleState, Params, batch_size, stack_params)
+from ._state import (PARAM_FIELDS, Kind, ParticleState, Params, batch_size,  # noqa: F401
+                     stack_params, unstack_params)
 from ._step import make_step
 
 HISTORY_KEYS = ("time", "dt", "cg_iterations", "cg_residual", "v_max", "n_surface", "lost",

@@ -102,9 +102,20 @@ class Simulation:
     def pair_capacity(self) -> int:
         return self.tables.capacities.pairs
 
+    @pair_capacity.setter
+    def pair_capacity(self, value: int):  # a resumed run restores its capacities
+        caps = dataclasses.replace(self.tables.capacities, pairs=int(value))
+        self.tables = Tables(self.tables.lists, caps, self.tables.solids)
+
     @property
     def solids(self):
         return self.tables.solids
+
+    @solids.setter
+    def solids(self, value):
+        caps = dataclasses.replace(self.tables.capacities,
+                                   solids=None if value is None else value.capacities)
+        self.tables = Tables(self.tables.lists, caps, value)
 
     # -- compilation --------------------------------------------------------------------------
     def _key(self):
