@@ -153,8 +153,11 @@ def test_joint_objective_is_the_pooled_loss_of_the_experiments(series):
            "singles": [s[1] for s in singles]})
     assert loss == pytest.approx(pooled, rel=1e-6)
     for name in ("beta", "mu"):
-        g = float(np.dot(m, [s[1][name] for s in singles]) / m.sum())
-        assert abs(g) > 0
+        gs = np.array([s[1][name] for s in singles])
+        g = float(np.dot(m, gs) / m.sum())
+        # the comparison can tell the pooled gradient from either experiment's alone (measured:
+        # beta -5.0e-8 and -1.3e-7, mu 1.7e-8 and 3.8e-8), far beyond its 1e-6 tolerance
+        assert np.all(np.abs(gs - g) > 0.1 * abs(g)), (name, gs, g)
         assert grad[name] == pytest.approx(g, rel=1e-6), name
     split = both.rollout.member_levels(levels)
     for i in (0, 1):
