@@ -202,7 +202,7 @@ def _calibrate(args):
             raise ValueError(f"--steps {args.steps}: allowed an integer >= 1")
         out = pathlib.Path(args.out)
         check_output_dir(out, force=args.force)
-        # several cases: one joint objective through the batched rollout (`_experiments`)
+        # several cases: one joint objective through the batched rollout (`_rollout.BatchRollout`)
         obj = Objective(scenes if len(scenes) > 1 else scene,
                         datas if len(scenes) > 1 else data, scene.params, names,
                         checkpoint=args.checkpoint, rollout_kwargs=kw)
