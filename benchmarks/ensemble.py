@@ -102,7 +102,8 @@ def run_ensemble(scene, b, steps, reps=3, sync=True, devices=None):
 
 def run_sequential(scene, b, steps, reps=3):
     t_end = t_window(scene, steps)
-    sim = scene.simulation(chunk_steps=CHUNK)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=CHUNK)
     nbrs0 = sim.nbrs
     params = [jisph.Params.create(beta=float(beta), u_ref=float(scene.params.u_ref),
                                   dtype=scene.config.jdtype) for beta in betas(b)]

@@ -119,7 +119,8 @@ def timed_run(n_target, dtype, steps, chunk, checks=False):
     scene = scene_for(n_target, dtype)
     build_s = time.perf_counter() - t
     t = time.perf_counter()
-    sim = scene.simulation(chunk_steps=chunk, pair_capacity=PAIR_CAPACITY)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=chunk, pair_capacity=PAIR_CAPACITY)
     alloc_s = time.perf_counter() - t
     dt0 = float(scene.state.dt)
     with warnings.catch_warnings(record=True) as caught:
@@ -198,7 +199,8 @@ def fits(n_target, dtype="float32"):
     t = time.perf_counter()
     scene = scene_for(n_target, dtype, cg_maxiter=20)
     build_s = time.perf_counter() - t
-    sim = scene.simulation(chunk_steps=1, pair_capacity=PAIR_CAPACITY)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=1, pair_capacity=PAIR_CAPACITY)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sim.advance(0.999 * float(scene.state.dt))

@@ -72,7 +72,8 @@ SCENES = {
 
 def measure(name, skin):
     scene, t_end = SCENES[name](skin)
-    sim = scene.simulation(chunk_steps=64)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=64)
     sim.advance(0.02 * t_end)  # compiles; not in the window
     steps0, wall0 = sim.steps, sim.wall_time
     n_hist0 = len(sim.history["rebuilt"])
@@ -114,7 +115,8 @@ def paired(name, skins, segments=8):
     sims, t_end = [], None
     for skin in skins:
         scene, t_end = SCENES[name](skin)
-        sim = scene.simulation(chunk_steps=64)
+        from jisph import Simulation
+        sim = Simulation.from_scene(scene, chunk_steps=64)
         sim.advance(0.02 * t_end)  # compiles; not timed
         sims.append(sim)
     walls = [[] for _ in skins]

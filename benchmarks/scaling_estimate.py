@@ -198,7 +198,8 @@ def memory_per_particle(cases=((20_000, "float32"), (80_000, "float32"), (80_000
     out = []
     for n, dt in cases:
         sc = g.scene_for(n, dt)
-        sim = sc.simulation(chunk_steps=16, pair_capacity=g.PAIR_CAPACITY)
+        from jisph import Simulation
+        sim = Simulation.from_scene(sc, chunk_steps=16, pair_capacity=g.PAIR_CAPACITY)
         tgt = jnp.asarray(1.0, sc.config.jdtype)
         m = sim._chunk().lower(sim.state, sim.nbrs, sim.params, tgt).compile().memory_analysis()
         total = m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes

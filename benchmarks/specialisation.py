@@ -45,7 +45,8 @@ def chunk_timer(scene, warm=0.05, window=0.1):
     of simulated time, from the same state) and returns its seconds per step."""
     import jax
 
-    sim = scene.simulation(chunk_steps=64)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=64)
     sim.advance(warm)  # compile, allocate, and reach a moving flow
     chunk = sim._chunk()
     args = (sim.state, sim.nbrs, sim.params,

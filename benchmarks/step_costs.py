@@ -108,7 +108,8 @@ def paired_times(jax_loop, args, loop, matrix, rounds=11):
 
 def measure(n_target, dtype):
     scene, dr = scene_for(n_target, dtype)
-    sim = scene.simulation(chunk_steps=16)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=16)
     tgt = jnp.asarray(float(sim.state.dt) * 16 * 0.999, sim.state.dt.dtype)
     t0 = time.perf_counter()
     sim._chunk().lower(sim.state, sim.nbrs, sim.params, tgt).compile()

@@ -68,7 +68,8 @@ def linearise(config_kw: dict, param_kw: dict, length=TANK["length"], depth=TANK
     config_kw = {"cg_rtol": 1e-12, **config_kw}
     params = jisph.Params.create(u_ref=math.sqrt(9.81 * depth), **param_kw)
     scene = jisph.still_tank(length, depth, dr=dr, params=params, **config_kw)
-    sim = scene.simulation(chunk_steps=16)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=16)
     st0 = sim.state
     if sim.config.dt_max is not None:
         st0 = st0.replace(dt=jnp.minimum(st0.dt, sim.config.dt_max))

@@ -81,7 +81,8 @@ def still_tank(t_end=20.0, jitter=0.0, every=0.1, seed=0, dr=0.02, **config):
     scene = jisph.still_tank(length=length, depth=depth, dr=dr, **config)
     if jitter:
         scene = jittered(scene, jitter, seed)
-    sim = scene.simulation(chunk_steps=128)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=128)
     m_total = float(scene.params.rho0) * dr * dr * int(np.sum(np.asarray(scene.state.kind) == 0))
     scale = m_total * 9.81 * depth  # M g H
     box = (-0.5 * dr, length + 0.5 * dr, -0.5 * dr)  # the wall particle lines
@@ -120,7 +121,8 @@ def collapse(t_end=0.3, a_over_dr=10, cfl=0.1, dtype="float64", **config):
                                  dtype=jnp.float64 if dtype == "float64" else jnp.float32)
     scene = jisph.column_collapse(a=a, dr=dr, tank_length=tank, params=params, dtype=dtype,
                                   **config)
-    sim = scene.simulation(chunk_steps=128)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=128)
     stop = None
     t0 = time.perf_counter()
     try:

@@ -67,7 +67,8 @@ def first_step(theta_deg: float, fill: str) -> dict:
     from jisph._step import make_step
 
     sc = scene(theta_deg, fill)
-    sim = sc.simulation(chunk_steps=4)
+    from jisph import Simulation
+    sim = Simulation.from_scene(sc, chunk_steps=4)
     st = sim.state
     step = make_step(sim.config, sim.spec, sim.pair_capacity, solids=sim.solids)
     (s1, _, code), info = step((st, sim.nbrs, jnp.zeros((), jnp.int32)), sim.params,
@@ -102,7 +103,8 @@ def density_ratio(sc):
 def evolve(theta_deg: float, fill: str, t_end: float) -> dict:
     """Free run from rest: v_max and the median speed every 0.5 s."""
     sc = scene(theta_deg, fill)
-    sim = sc.simulation(chunk_steps=32)
+    from jisph import Simulation
+    sim = Simulation.from_scene(sc, chunk_steps=32)
     fluid = np.asarray(sim.state.kind) == 0
     out = dict(theta_deg=theta_deg, fill=fill, t=[], v_max=[], v_median=[])
     for t in np.arange(0.5, t_end + 1e-9, 0.5):

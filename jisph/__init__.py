@@ -28,7 +28,7 @@ from ._state import Kind, Params, ParticleState  # noqa: E402
 from ._schemes import SCHEMES, Scheme, get_scheme  # noqa: E402
 from ._step import SceneConfig, StepInfo, initial_state, make_step, scene_config  # noqa: E402
 
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: E402,F401
 
 __all__ = [
     "CalibrationResult", "Case", "CaseError", "EnsembleResult", "Objective", "Result",

@@ -12,6 +12,13 @@ import argparse
 import math
 import pathlib
 import sys
+from ._cases import CaseError, available_cases, load_case
+from ._output import RunDirectory, atomic_write_text, check_output_dir, write_csv
+from ._run import load_result, measure_level, read_case_file, simulate
+from ._report import animate, plot_result, summary_line, write_outputs
+from ._ensemble import grid_points, params_grid, simulate_batch
+from ._calibrate import Objective, RolloutError, case_data_points
+from ._version import __version__
 
 
 def _fail(msg: str, code: int = 2):
@@ -49,9 +56,6 @@ def _overrides(args) -> dict:
 
 
 def _run(args):
-    from ._cases import CaseError, load_case
-    from ._output import RunDirectory, check_output_dir
-    from ._run import read_case_file
 
     resume = getattr(args, "resume", None)
     if resume is not None:
@@ -85,8 +89,6 @@ def _run(args):
         except FileExistsError as e:
             _fail(str(e))
         run_dir = RunDirectory(out, force=args.force)
-    from ._report import summary_line, write_outputs
-    from ._run import simulate
 
     try:
         result = simulate(case, progress=not args.quiet, raise_on_stop=False, run_dir=run_dir,
@@ -131,10 +133,6 @@ def _parse_vary(items):
 def _sweep(args):
     import numpy as np
 
-    from ._cases import CaseError, load_case
-    from ._ensemble import grid_points, params_grid, simulate_batch
-    from ._output import check_output_dir, write_csv
-    from ._run import measure_level
 
     axes = _parse_vary(args.vary)
     try:
@@ -182,14 +180,11 @@ def _calibrate(args):
 
     import numpy as np
 
-    from ._cases import CaseError, load_case
-    from ._output import atomic_write_text, check_output_dir, write_csv
 
     names = [n.strip().removeprefix("physics.") for n in args.fit.split(",") if n.strip()]
     try:
         cases = [load_case(c, **_overrides(args)) for c in args.case]
         scenes = [c.build() for c in cases]
-        from ._calibrate import Objective, case_data_points
 
         datas = [case_data_points(c) for c in cases]
         case, scene = cases[0], scenes[0]
@@ -208,7 +203,6 @@ def _calibrate(args):
                         checkpoint=args.checkpoint, rollout_kwargs=kw)
     except (CaseError, ValueError, FileExistsError) as e:
         _fail(str(e))
-    from ._calibrate import RolloutError
 
     try:
         res = obj.calibrate("gauss-newton" if args.optimizer == "gauss-newton" else None,
@@ -248,8 +242,6 @@ def _calibrate(args):
 
 
 def _plot(args):
-    from ._report import animate, plot_result
-    from ._run import load_result
 
     out = pathlib.Path(args.outdir)
     try:
@@ -320,12 +312,10 @@ def main(argv=None):
     pl.add_argument("--no-animation", action="store_true")
     args = ap.parse_args(argv)
     if args.version:
-        from . import __version__
 
         print(__version__)
         return 0
     if args.cmd == "list":
-        from ._cases import CaseError, available_cases
 
         try:
             cases = available_cases()

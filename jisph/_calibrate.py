@@ -60,6 +60,9 @@ from ._step import SceneConfig, initial_state
 from ._layout import SceneBatch, stack_scenes
 from ._rollout import (CFLWarning, LevelGauge, Rollout, RolloutError, RolloutInfo,  # noqa: F401
                        BatchRollout, gauge_for, rollout, schedule, smooth_level)
+from ._scenes import Scene, bed_elevation, bed_polyline, neighbor_spec
+from ._data import read_csv
+from ._validate import data_points
 
 DEFAULT_BOUNDS = {"beta": (0.5, 0.99), "mu": (0.0, math.inf)}
 
@@ -480,7 +483,6 @@ def spheric_test5(dr=0.0095, params=None, geometry=None, **config_kw):
     default dr = 9.5 mm the tailwater is exactly 4 rows (38 mm), the gate exactly 40 columns,
     and the reservoir 16 rows (152 mm, +1.3 %); the depths used are in `scene.info`.
     """
-    from ._scenes import Scene, neighbor_spec
 
     g = dict(SPHERIC5, **(geometry or {}))
     config = SceneConfig(dr=dr, **config_kw)
@@ -507,7 +509,6 @@ def spheric_test5_data(snapshots=None, drop_overturned=True):
     Points in overturned parts of a profile (`overturned`) are dropped by default: the
     smooth level is a depth (area per length), not an upper surface.
     """
-    from ._data import read_csv
 
     d = read_csv(SPHERIC5_FILE, required=("k", "t_s", "x_cm", "y_cm"))
     keep = np.ones(len(d["k"]), bool)
@@ -531,8 +532,6 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
     (and ≤ x_max), "level" and "depth" depths > 2 dr (a depth becomes a level: + the bed
     elevation at x); overturned parts of digitised profiles are dropped (the smooth level is
     a depth). Raises ValueError naming the case when nothing is left."""
-    from ._scenes import _bed_polyline, bed_elevation
-    from ._validate import data_points
 
     t_end = case.t_end if t_end is None else float(t_end)
     ts, xs, ys, src = [], [], [], []
@@ -541,7 +540,7 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
             continue
         t, x, y = data_points(case, entry, t_end, drop_overturned=True)
         if entry["kind"] == "depth":
-            y = y + bed_elevation(_bed_polyline(case), x)
+            y = y + bed_elevation(bed_polyline(case), x)
         ts.append(t)
         xs.append(x)
         ys.append(y)

@@ -18,7 +18,9 @@ import pathlib
 import tomllib
 
 from ._data import CASES_DIR, DATA_DIR, read_csv
+from ._results import CaseError  # noqa: F401  (raised here; public as jisph.CaseError)
 from ._schemes import DEFAULT_SCHEME, SCHEMES, get_scheme, stage_names
+from ._scenes import channel_scene
 
 DEFAULTS = CASES_DIR / "defaults.toml"
 
@@ -38,10 +40,6 @@ P_MIN = 0.2  # default p_min of a "pressure" data set (P = p / (rho0 g H))
 
 DATA_COLUMNS = {"level": ("t_s", "x_m", "h_m"), "depth": ("t_s", "x_m", "h_m"), "front": ("T", "Z"),
                 "profiles": ("t_s", "x_cm", "y_cm"), "pressure": ("T", "P")}
-
-
-class CaseError(ValueError):
-    """A case file or override is invalid; the message names the key, value and file."""
 
 
 def _check_cases_dir() -> None:
@@ -332,7 +330,6 @@ class Case:
 
     def build(self):
         """The `Scene` (geometry, config, params, initial state) of this case."""
-        from ._scenes import channel_scene
 
         return channel_scene(self)
 

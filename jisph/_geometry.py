@@ -20,6 +20,8 @@ import os
 from typing import Optional
 
 import numpy as np
+from ._state import Kind
+from . import _kernels as K
 
 N_LAYERS = 3  # one wall line + two dummy lines
 
@@ -319,7 +321,6 @@ def build(polylines, fluid_points, dr, walls: str = "fitted", origin=(0.0, 0.0),
         (`lattice_walls`: the fluid lattice with cell centres at ``origin + (i + ½, j + ½) dr``
         continued into the solid, limited to ``x_range``).
     """
-    from ._state import Kind
 
     if walls not in ("fitted", "lattice"):
         raise ValueError(f"walls = {walls!r}: expected 'fitted' or 'lattice'")
@@ -389,7 +390,6 @@ def add_body(geometry: Geometry, poly) -> Geometry:
     polyline `poly`, e.g. a `gate_polyline`) added and marked `moving`. The body's particles
     are kept whole (not thinned against the other boundaries, which the body may touch) and
     its dummies copy its own wall particles; the order stays fluid, walls, dummies."""
-    from ._state import Kind
 
     bp, bl, bn = wall_layers(np.asarray(poly, np.float64), geometry.dr)
     kind = geometry.kind
@@ -462,7 +462,6 @@ def kernel_imbalance(points, others, dr, h):
     leaves at i, in units of that pressure's ρ0-scaled gradient. Returns ``[M, 2]``."""
     from scipy.spatial import cKDTree
 
-    from . import _kernels as K
 
     allp = np.concatenate([points, others])
     tree = cKDTree(allp)

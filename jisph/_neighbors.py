@@ -39,7 +39,7 @@ MAX_REALLOCATIONS = 6  # per chunk, before the run stops with an error
 
 def _partition():
     # jax-md's package __init__ imports every module (energy, rigid_body, nn with flax and
-    # e3nn): about 10 s and 190 small compiles per process (measured: `sc.simulation()` of a
+    # e3nn): about 10 s and 190 small compiles per process (measured: a `Simulation` of a
     # 602-particle column 12.5 s, 10.1 s of it `import jax_md`), paid by every CLI call.
     # partition and space need only util and dataclasses, so unless the package is already
     # imported they are loaded under a bare package module that is dropped again afterwards:

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+from ._state import ParticleState
 
 __all__ = [
     "STATE_FIELDS",
@@ -446,7 +447,6 @@ def state_from_arrays(arrays: dict, dtype=None):
     """
     import jax.numpy as jnp
 
-    from ._state import ParticleState
 
     missing = [k for k in STATE_FIELDS if k not in arrays]
     if missing:

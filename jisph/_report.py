@@ -13,10 +13,12 @@ import numpy as np
 from ._output import atomic_write_text, write_csv
 from ._scenes import bed_elevation
 from ._validate import AHEAD_DEPTHS, BORE_COLUMNS, compare
+from ._version import __version__
+from ._output import RunDirectory, load_state
+from ._run import read_case_file
 
 
 def _provenance(result) -> list:
-    from . import __version__
 
     c = result.case
     o = c["outputs"]
@@ -160,7 +162,6 @@ def _versions() -> dict:
 
     import jax
 
-    from . import __version__
 
     return dict(jisph=__version__, jax=jax.__version__, python=platform.python_version(),
                 device=str(jax.devices()[0]))
@@ -318,8 +319,6 @@ def animate(run_dir, path=None, fps: int = 8) -> pathlib.Path:
     import matplotlib.pyplot as plt
     from matplotlib import animation
 
-    from ._output import RunDirectory, load_state
-    from ._run import read_case_file
 
     rd = RunDirectory.open(run_dir)
     case = read_case_file(rd.path)

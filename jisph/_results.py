@@ -69,3 +69,7 @@ class SimulationError(RuntimeError):
         if detail:
             msg += f" ({detail})"
         super().__init__(msg)
+
+
+class CaseError(ValueError):
+    """A case file or override is invalid; the message names the key, value and file."""

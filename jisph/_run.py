@@ -18,11 +18,16 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ._cases import Case, load_case
+from ._cases import Case, case_from_settings, load_case
 from ._results import SimulationError
 from . import _reading
 from ._scenes import Scene, bed_elevation
 from ._state import Kind
+from ._simulate import Simulation
+from . import _kernels as K
+from ._output import (RunDirectory, atomic_write_text, frame_fields, save_state, state_arrays,
+                      state_from_arrays, write_pvd, write_vtu)
+from ._kernels import lattice_density
 
 
 def measure_level(position, kind, active, x_stations, dr, bed=None, h=None):
@@ -43,7 +48,6 @@ def probe_pressure(position, pressure, kind, active, probes, h):
     Neumann pressures spike at an impact (a prototype of Buchner's tank at dr = H/40, over the
     63 points with P >= 0.1: 113 % mean error with them, 55 % without). Where no fluid
     particle is that near the sensor is dry and reads the air's gauge pressure, 0 (host)."""
-    from . import _kernels as K
 
     probes = np.asarray(probes, float).reshape(-1, 2)
     fl = (np.asarray(kind) == Kind.FLUID) & np.asarray(active)
@@ -184,7 +188,6 @@ def write_case_file(case: Case, run_dir) -> None:
     """The resolved settings of `case` as ``case.json`` in the run directory (read by resume)."""
     import json
 
-    from ._output import atomic_write_text
 
     atomic_write_text(pathlib.Path(run_dir) / CASE_FILE, json.dumps(
         dict(name=case.name, path=str(case.path), settings=case.settings), indent=1))
@@ -194,7 +197,6 @@ def read_case_file(run_dir) -> Case:
     """The `Case` a run directory was started with (its ``case.json``), validated again."""
     import json
 
-    from ._cases import case_from_settings
 
     path = pathlib.Path(run_dir) / CASE_FILE
     if not path.is_file():
@@ -214,7 +216,6 @@ class _Frames:
     written last: it is what makes a frame complete."""
 
     def __init__(self, run_dir, case: Case, frames=()):
-        from ._output import RunDirectory
 
         self.dir = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
         self.case = case
@@ -222,8 +223,6 @@ class _Frames:
 
     def write(self, sim, k_sample: int, samples: dict, snaps: dict, wall_time: float,
               stopped: Optional[str] = None):
-        from ._output import frame_fields, save_state, state_arrays, write_pvd, write_vtu
-        from ._kernels import lattice_density
 
         final = stopped is not None
         if not final:  # the list a resumed run would build from this state
@@ -275,7 +274,6 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     if resume:
         if run_dir is None:
             raise ValueError("resume=True needs the run_dir to resume")
-        from ._output import RunDirectory
 
         run_dir = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
         if case is None:
@@ -293,7 +291,7 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     if t_end != case.t_end:
         case = case.replace(**{"run.t_end": t_end})
     scene = case.build()
-    sim = scene.simulation(chunk_steps=case["run"]["chunk_steps"])
+    sim = Simulation.from_scene(scene, chunk_steps=case["run"]["chunk_steps"])
     if params is not None:
         sim.params = params
     dr = case.dr
@@ -393,7 +391,6 @@ def _stacked(samples: dict, n_stations: int, n_probes: int) -> dict:
 
 def _restore(frame, sim, samples, snaps, frames, times):
     """Load a complete frame into a fresh simulation; returns (sample index, wall time)."""
-    from ._output import state_from_arrays
 
     a, meta = frame.arrays, frame.meta
     if meta.get("final"):
@@ -438,14 +435,12 @@ def load_result(run_dir) -> Result:
     """The `Result` of a run directory, from its ``case.json`` and newest complete frame
     (samples, snapshots and the frame's particle state as `state`; `simulation` is None,
     `error` the stop message as a string when the run stopped). Used by ``jisph plot``."""
-    from ._output import RunDirectory
 
     rd = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
     case = read_case_file(rd.path)
     frame = rd.latest_state()
     if frame is None:
         raise FileNotFoundError(f"no complete frame in {rd.state_dir}")
-    from ._output import state_from_arrays
 
     a, meta = frame.arrays, frame.meta
     scene = case.build()

@@ -16,6 +16,8 @@ from ._neighbors import NeighborSpec
 from ._schemes import get_scheme
 from ._state import Kind, Params
 from ._step import SceneConfig, initial_state, scene_config
+from ._results import CaseError
+from . import _reading
 
 
 class GeometryWarning(UserWarning):
@@ -32,11 +34,6 @@ class Scene:
     params: Params
     state: object
     info: dict = dataclasses.field(default_factory=dict)  # case name and named geometry
-
-    def simulation(self, **kwargs):
-        from ._simulate import Simulation
-
-        return Simulation(self.config, self.spec, self.state, self.params, **kwargs)
 
 
 def list_cutoff(params: Params, config: SceneConfig) -> float:
@@ -84,7 +81,6 @@ def fluid_rows(kind):
 def case_params(case, depth: float, dtype):
     """`Params` of a case's [physics], with u_ref = sqrt(g·depth) (1 without gravity); a bad
     value is a `CaseError` naming the case file."""
-    from ._cases import CaseError
 
     phys = dict(case["physics"])
     try:
@@ -136,7 +132,6 @@ def column_collapse(a=0.1, height_ratio=2.0, tank_length=None, dr=0.005, params=
 
 def front_position(state, dr, h=None) -> float:
     """The surge front of a state (m, `_reading.front`); `h` default 1.2 dr."""
-    from . import _reading
 
     x = np.asarray(state.position)
     live = (np.asarray(state.kind) == 0) & np.asarray(state.active)
@@ -145,7 +140,6 @@ def front_position(state, dr, h=None) -> float:
 
 def _gate_polyline(case, bed):
     """The gate of a case (`geo.gate_polyline`), checked to stand on a flat stretch of floor."""
-    from ._cases import CaseError
 
     g, dr = case["geometry"], case.dr
     x0 = g["gate"]["x"]
@@ -165,9 +159,8 @@ def _gate_polyline(case, bed):
     return geo.gate_polyline(x0, g["gate"]["height"], dr)
 
 
-def _bed_polyline(case):
+def bed_polyline(case):
     """The channel's solid boundary (solid on the right) from the [geometry] of a case."""
-    from ._cases import CaseError
 
     g = case["geometry"]
     x0, x1, top = g["x_start"], g["x_end"], g["wall_height"]
@@ -277,10 +270,9 @@ def _packed(fluid, blocks, bed, dr, h_over_dr):
 
 def channel_scene(case) -> Scene:
     """The `Scene` of a declarative case (see `cases/defaults.toml`)."""
-    from ._cases import CaseError
 
     g, dr = case["geometry"], case.dr
-    bed = _bed_polyline(case)
+    bed = bed_polyline(case)
     blocks = sorted(g["fluid"], key=lambda f: f["x0"])
     for a, b in zip(blocks, blocks[1:]):
         if b["x0"] < a["x1"] - 1e-12:

@@ -86,6 +86,12 @@ class Simulation:
         self.wall_time = 0.0
         self._compiled: dict = {}
 
+    @classmethod
+    def from_scene(cls, scene, **kwargs) -> "Simulation":
+        """The simulation of a `Scene` (its config, spec, initial state and params); `kwargs`
+        as the constructor's (chunk_steps, solve, capacities)."""
+        return cls(scene.config, scene.spec, scene.state, scene.params, **kwargs)
+
     # -- tables -------------------------------------------------------------------------------
     @property
     def nbrs(self):

@@ -13,6 +13,8 @@ import numpy as np
 
 from ._data import read_csv
 from ._scenes import case_params, column_collapse, front_position
+from ._simulate import Simulation
+from ._cases import load_case
 
 A_MARTIN_MOYCE = 2.25 * 0.0254  # the larger column of Martin & Moyce (1952), a = 2.25 in
 
@@ -33,7 +35,6 @@ def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, c
     `scene_config` (scheme stages included) override them.
     Returns a dict with the computed front Z(T), the errors per series, and the run time.
     """
-    from ._cases import load_case
 
     case = load_case("martin_moyce_1952")
     solver = dict(case["solver"])
@@ -47,7 +48,7 @@ def martin_moyce(a_over_dr=20, T_end=None, tank_over_a=15.0, a=A_MARTIN_MOYCE, c
         T_end = float(np.max(data["T"]))
     dr = a / a_over_dr
     scene = column_collapse(a=a, dr=dr, tank_length=tank_over_a * a, **config)
-    sim = scene.simulation(chunk_steps=chunk_steps)
+    sim = Simulation.from_scene(scene, chunk_steps=chunk_steps)
     T_out = np.arange(0.1, T_end + 1e-9, 0.1)
     Z = []
     t0 = time.perf_counter()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 from jisph import _geometry as geo
 from jisph._cases import CaseError, available_cases, load_case
 from jisph._state import Kind
@@ -133,7 +134,7 @@ def test_normals_on_slopes():
 
 def test_every_case_runs_a_few_steps(built):
     case, scene = built
-    sim = scene.simulation(chunk_steps=4)
+    sim = Simulation.from_scene(scene, chunk_steps=4)
     st = sim.advance(4 * float(scene.state.dt) * 0.999)
     assert st.step >= 3
     assert np.all(np.isfinite(np.asarray(st.position)))

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 from conftest import run_on_two_host_devices
 from jisph._ensemble import (Ensemble, grid_points, params_grid, process_slice,
                              simulate_batch, stack_params, unstack_params)
@@ -41,7 +42,7 @@ def references():
     same initial neighbour list object keeps the jit cache warm; a fresh Simulation per run
     would compile four times)."""
     sc = scene()
-    sim = sc.simulation(chunk_steps=CHUNK)
+    sim = Simulation.from_scene(sc, chunk_steps=CHUNK)
     nbrs0 = sim.nbrs
     out = []
     for beta in BETAS:

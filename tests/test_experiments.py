@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 from jisph import _calibrate as C
 from jisph._layout import stack_scenes
 from jisph._scenes import list_cutoff
@@ -99,7 +100,7 @@ def test_simulate_batch_over_experiments_matches_separate_runs():
     res = jisph.simulate_batch(batch, t_end=0.05, chunk_steps=16)
     assert res.trace_count == 1 and all(res.ok)
     for i, s in enumerate(sc):
-        sim = s.simulation(chunk_steps=16)
+        sim = Simulation.from_scene(s, chunk_steps=16)
         ref = sim.advance(0.05)
         got = batch.member(i, res.states)
         assert int(got.step) == int(ref.step)

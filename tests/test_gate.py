@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jisph import _kernels as K
+from jisph import Simulation
 from jisph import _neighbors as nb
 from jisph._cases import CaseError, load_case
 from jisph._state import Kind
@@ -67,7 +68,7 @@ def test_water_is_filled_clear_of_the_gate_and_the_rest_counted(scene):
 
 
 def test_gate_is_lifted_at_its_speed_then_stops_and_releases_the_water(scene):
-    sim = scene.simulation(chunk_steps=32)
+    sim = Simulation.from_scene(scene, chunk_steps=32)
     g = scene.geometry
     mv = g.moving
     fluid = g.kind == Kind.FLUID
@@ -104,7 +105,7 @@ def test_a_closed_gate_holds_the_water():
     scene = case.build()
     g = scene.geometry
     upstream = (g.kind == Kind.FLUID) & (g.position[:, 0] < X0)
-    state = scene.simulation(chunk_steps=32).advance(0.25)
+    state = Simulation.from_scene(scene, chunk_steps=32).advance(0.25)
     x = np.asarray(state.position)
     # none past the upstream face's wall line (pressed against the face, some come within
     # 0.3 dr of it, as against the fixed walls)
@@ -119,7 +120,7 @@ def test_a_fast_gate_sets_the_time_step():
     case = load_case(GATE, **{"geometry.gate": {"x": X0, "height": 0.15, "speed": 20.0,
                                                  "lift": 0.15}})
     scene = case.build()
-    sim = scene.simulation(chunk_steps=32)
+    sim = Simulation.from_scene(scene, chunk_steps=32)
     sim.advance(0.01)
     h = sim.history
     t, dt = np.asarray(h["time"]), np.asarray(h["dt"])
@@ -149,7 +150,7 @@ def test_gate_gives_the_same_trajectory_with_and_without_static_solid_pairs(scen
                                                                 static_solid_pairs=False))
     out = []
     for sc in (scene, off):
-        sim = sc.simulation(chunk_steps=32)
+        sim = Simulation.from_scene(sc, chunk_steps=32)
         state = sim.advance(0.06)
         out.append((sim.steps, np.asarray(state.position), np.asarray(state.pressure)))
     (n0, x0, p0), (n1, x1, p1) = out

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 import jisph
+from jisph import Simulation
 from jisph._driver import make_chunk
 
 
@@ -19,7 +20,7 @@ def rollout():
     u_ref = (9.81 * 0.1) ** 0.5
     scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2,
                                   dt_max=0.5 * 0.2 * 0.01 / u_ref)
-    sim = scene.simulation(chunk_steps=8)
+    sim = Simulation.from_scene(scene, chunk_steps=8)
     sim.advance(0.02)  # a moving free surface first
     # β = 0.94: the paper's value, where rule (11) flags the surface rows and their neighbours
     # cross its ramp (at the flood scheme's 0.7 nothing in this collapse is near the threshold

@@ -10,7 +10,7 @@ import pytest
 
 PKG = pathlib.Path(__file__).resolve().parent.parent / "jisph"
 LAYERS = {
-    "core": ["_state", "_results", "_kernels", "_data", "_neighbors", "_operators", "_pressure",
+    "core": ["_version", "_state", "_results", "_kernels", "_data", "_neighbors", "_operators", "_pressure",
              "_schemes", "_stages", "_step", "_reading"],
     "scenes": ["_geometry", "_scenes", "_cases", "_layout"],
     "drivers": ["_driver", "_simulate", "_ensemble", "_rollout"],
@@ -41,22 +41,11 @@ def test_every_module_has_a_layer():
                               f"layers naming no module: {sorted(set(RANK) - mods)}"
 
 
-# not yet one way down (issue 29, open): function-local imports of the package's own modules
-# remain in these, and `_scenes` reaches up to `_simulate` (Scene.simulation) and sideways to
-# `_cases` (the cycle below); each entry goes when its module is fixed (strict: a fixed module
-# fails here until it is removed from this list)
-NOT_YET = {"__main__", "_calibrate", "_cases", "_geometry", "_output", "_report", "_run",
-           "_scenes", "_validate"}
-
-
-@pytest.mark.parametrize("module", [
-    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason="function-local imports "
-                                            "remain (issue 29)")) if m in NOT_YET else m
-    for m in sorted(RANK)])
+@pytest.mark.parametrize("module", sorted(RANK))
 def test_imports_go_one_way_down(module):
     bad = []
     for target, names, top, line in imports(PKG / f"{module}.py"):
-        if target == "__version__" or target not in RANK:
+        if target not in RANK:
             continue
         if RANK[target] > RANK[module]:
             bad.append(f"line {line}: {module} ({_layer(module)}) imports {target} "
@@ -69,7 +58,6 @@ def test_imports_go_one_way_down(module):
     assert not bad, "\n".join(bad)
 
 
-@pytest.mark.xfail(strict=True, reason="_scenes <-> _cases (function-local imports; issue 29)")
 def test_no_import_cycle():
     graph = {m: {t for t, _, _, _ in imports(PKG / f"{m}.py") if t in RANK and t != m}
              for m in RANK}

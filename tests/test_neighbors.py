@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 from jisph import _neighbors as nb
 
 
@@ -79,10 +80,10 @@ def _collapse():
 
 def test_forced_overflow_recovers_with_same_trajectory():
     t_end = 0.03
-    ample = _collapse().simulation(chunk_steps=32)
+    ample = Simulation.from_scene(_collapse(), chunk_steps=32)
     ref = ample.advance(t_end)
     assert not ample.reallocations
-    tiny = _collapse().simulation(chunk_steps=32, pair_capacity=6, neighbor_capacity=8)
+    tiny = Simulation.from_scene(_collapse(), chunk_steps=32, pair_capacity=6, neighbor_capacity=8)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         got = tiny.advance(t_end)
@@ -101,7 +102,7 @@ def test_rebuilds_are_recorded_where_the_skin_is_crossed():
     """`StepInfo.rebuilt` (history "rebuilt") marks exactly the steps where jax-md rebuilt its
     list: where its reference positions changed, which it does when a particle has moved more
     than half the skin since the last rebuild."""
-    sim = _collapse().simulation(chunk_steps=1)
+    sim = Simulation.from_scene(_collapse(), chunk_steps=1)
     half_skin = 0.5 * sim.spec.skin
     refs, xs = [np.asarray(sim.nbrs.reference_position)], [np.asarray(sim.state.position)]
 

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import pytest
 
 import jisph
+from jisph import Simulation
 from jisph._driver import make_chunk
 
 HOST = re.compile(r"callback|infeed|outfeed|send|recv|host", re.IGNORECASE)
@@ -20,7 +21,7 @@ HOST = re.compile(r"callback|infeed|outfeed|send|recv|host", re.IGNORECASE)
 
 def _lowered_chunk(dtype, **config):
     scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2, dtype=dtype, **config)
-    sim = scene.simulation(chunk_steps=8)
+    sim = Simulation.from_scene(scene, chunk_steps=8)
     step = jisph.make_step(scene.config, scene.spec, sim.pair_capacity)
     chunk = jax.jit(make_chunk(step, 8))
     tgt = jnp.asarray(0.01, scene.config.jdtype)
@@ -72,7 +73,7 @@ def test_step_runs_under_strict_dtype_promotion(dtype, options):
 
 def test_open_channel_step_runs_under_strict_dtype_promotion():
     scene = jisph.load_case("ozmen_cagatay_2014", dr=0.05, dtype="float32").build()
-    sim = scene.simulation(chunk_steps=8)
+    sim = Simulation.from_scene(scene, chunk_steps=8)
     _strict_chunk(scene, sim, jnp.asarray(0.01, jnp.float32), "float32")
 
 

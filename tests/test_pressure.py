@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 from jisph import _pressure
 
 
@@ -45,7 +46,7 @@ def _capture(laplacian, dr=0.005, static_solids=False, **config):
     if key not in _CAPTURED:
         scene = jisph.column_collapse(a=0.05, dr=dr, tank_length=0.2, laplacian=laplacian,
                                       **config)
-        sim = scene.simulation(chunk_steps=16)
+        sim = Simulation.from_scene(scene, chunk_steps=16)
         sim.advance(0.02)  # motion, a free surface and wetted walls
         seen = _record_ppe(scene.config, scene.spec, sim,
                            sim.solids if static_solids else None)
@@ -282,7 +283,7 @@ def test_compression_source_is_the_density_term_of_compressed_particles_only():
     import dataclasses
 
     scene = jisph.column_collapse(a=0.05, dr=0.005, tank_length=0.2)
-    sim = scene.simulation(chunk_steps=16)
+    sim = Simulation.from_scene(scene, chunk_steps=16)
     sim.advance(0.02)
     b = {}
     for source in ("divergence_free", "mixed", "compression"):

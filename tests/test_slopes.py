@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 from jisph import _geometry as geo
 from jisph._cases import load_case
 from jisph._state import Kind
@@ -21,7 +22,7 @@ def _first_step_acceleration(scene):
 
     from jisph._step import make_step
 
-    sim = scene.simulation(chunk_steps=4)
+    sim = Simulation.from_scene(scene, chunk_steps=4)
     st = sim.state
     step = make_step(sim.config, sim.spec, sim.pair_capacity, solids=sim.solids)
     (s1, _, code), _ = step((st, sim.nbrs, jnp.zeros((), jnp.int32)), sim.params,

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 from jisph import _geometry as geo
 from jisph import _kernels as K
 from jisph import _operators as ops
@@ -66,7 +67,7 @@ def test_relaxed_source_restores_a_compressed_still_tank():
     x = np.asarray(st.position).copy()
     x[fluid] = x[fluid] * 0.98 + np.array([0.004, 0.0])  # pulled together, off the wall
     scene.state = st.replace(position=jnp.asarray(x))
-    sim = scene.simulation(chunk_steps=64)
+    sim = Simulation.from_scene(scene, chunk_steps=64)
     h = float(scene.params.h_over_dr) * dr
     tau = float(scene.params.density_relaxation) * math.sqrt(h / G)
 
@@ -91,7 +92,7 @@ def test_hydrostatic_dummies_carry_the_weight_through_the_wall_layers():
     scene = jisph.still_tank(length=0.4, depth=0.2, dr=0.02)
     for dummy, slope in (("hydrostatic", -RHO * G), ("copy", 0.0)):
         sc = jisph.still_tank(length=0.4, depth=0.2, dr=0.02, dummy_pressure=dummy)
-        sim = sc.simulation(chunk_steps=1)
+        sim = Simulation.from_scene(sc, chunk_steps=1)
         st = sim.advance(float(sc.state.dt))
         x, p, k = (np.asarray(a) for a in (st.position, st.pressure, st.kind))
         col = (np.abs(x[:, 0] - 0.21) < 1e-9) & (k != int(Kind.FLUID)) & (x[:, 1] < 0)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 from conftest import fluid_mask, sqrt_gh
 
 RHO, G = 1000.0, 9.81
@@ -38,7 +39,7 @@ def check_containment(state, length, dr):
 def tank_run(tank):
     """The acceptance run of issue 28: 1 m x 0.5 m of still water at dr = 0.02 m for 3 s with
     the default scheme ("flood", as every case)."""
-    sim = tank.simulation(chunk_steps=256)
+    sim = Simulation.from_scene(tank, chunk_steps=256)
     state = sim.advance(3.0)
     return tank, sim, state
 
@@ -75,7 +76,7 @@ def test_mass_is_exact(tank_run):
 
 def test_new_params_do_not_retrace():
     scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2)
-    sim = scene.simulation(chunk_steps=16)
+    sim = Simulation.from_scene(scene, chunk_steps=16)
     sim.advance(0.01)
     assert sim.trace_count == 1
     for beta, mu in [(0.90, 1e-3), (0.97, 5e-3)]:
@@ -87,13 +88,13 @@ def test_new_params_do_not_retrace():
 def test_float32_runs_and_keeps_its_dtype():
     scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2, dtype="float32",
                                   cg_rtol=1e-5)
-    sim = scene.simulation(chunk_steps=32)
+    sim = Simulation.from_scene(scene, chunk_steps=32)
     s = sim.advance(0.05)
     for leaf in (s.position, s.velocity, s.pressure, s.density, s.time, s.dt):
         assert leaf.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(s.position)))
     # same run in float64: the front agrees to round-off level of the solver tolerance
-    s64 = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2).simulation(
+    s64 = Simulation.from_scene(jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2),
         chunk_steps=32).advance(0.05)
     f32 = jisph._scenes.front_position(s, 0.01)
     f64 = jisph._scenes.front_position(s64, 0.01)
@@ -106,7 +107,7 @@ def test_too_large_a_step_is_rejected_and_retried_with_half_the_step():
     Δt, loudly counted, and the run goes on, finite, to its target."""
     params = jisph.Params.create(cfl=5.0, u_ref=1.0)
     scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2, params=params)
-    sim = scene.simulation(chunk_steps=16)
+    sim = Simulation.from_scene(scene, chunk_steps=16)
     s = sim.advance(0.05)
     assert float(s.time) == pytest.approx(0.05)
     assert sim.rejected > 0
@@ -119,7 +120,7 @@ def test_too_large_a_step_stops_eq_10_with_last_good_state():
     the run loudly and keeps its last good state."""
     scene = jisph.column_collapse(a=0.05, dr=0.01, tank_length=0.2, scheme="farmani2019",
                                   max_step_displacement=0.01)
-    sim = scene.simulation(chunk_steps=16)
+    sim = Simulation.from_scene(scene, chunk_steps=16)
     with pytest.raises(jisph.SimulationError) as err:
         sim.advance(0.5)
     e = err.value
@@ -175,7 +176,7 @@ def test_time_step_rule(tank_run):
 
 def test_no_sliver_step_before_an_output(tank):
     """Outputs 1e-3 Δt past a whole number of steps: no step shorter than Δt/2, each output hit."""
-    sim = tank.simulation(chunk_steps=16)
+    sim = Simulation.from_scene(tank, chunk_steps=16)
     expected = float(tank.params.cfl) * tank.config.dr / float(tank.params.u_ref)
     targets = [k * 7 * expected + 1e-3 * expected for k in (1, 2, 3)]
     for t in targets:
@@ -254,7 +255,7 @@ def test_fluid_rows_skip_solids_and_change_nothing(shifting):
     runs = []
     for rows in (n_fluid, None):
         s = dataclasses.replace(scene, spec=dataclasses.replace(scene.spec, fluid_rows=rows))
-        sim = s.simulation(chunk_steps=32)
+        sim = Simulation.from_scene(s, chunk_steps=32)
         state = sim.advance(0.06)
         runs.append((sim.steps, np.asarray(state.position), np.asarray(state.pressure)))
     assert runs[0][0] == runs[1][0] > 50
@@ -290,7 +291,7 @@ def test_static_solid_pairs_give_the_same_trajectory_and_recover_from_overflow()
                                                                 static_solid_pairs=False))
     runs = []
     for sc, squeeze in ((off, False), (scene, False), (scene, True)):
-        sim = sc.simulation(chunk_steps=32)
+        sim = Simulation.from_scene(sc, chunk_steps=32)
         if squeeze:
             sim.solids = sim.solids.with_capacities([1] * len(sim.solids.blocks))
         with warnings.catch_warnings(record=True) as caught:

@@ -47,7 +47,8 @@ def run(dx, tf, dT=0.1, chunk_steps=128, dtype="float64", progress=False, clamp=
         params = jisph.Params.create(u_ref=math.sqrt(9.81 * H), cfl=cfl)
     scene = column_collapse(a=a, height_ratio=H / a, tank_length=L, dr=dx, dtype=dtype,
                             clamp_negative_pressure=clamp, params=params)
-    sim = scene.simulation(chunk_steps=chunk_steps)
+    from jisph import Simulation
+    sim = Simulation.from_scene(scene, chunk_steps=chunk_steps)
     ts = pg.t_scale(a)
     T_end = tf * ts
     T_out = list(np.arange(dT, T_end - 1e-9, dT)) + [T_end]

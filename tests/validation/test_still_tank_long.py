@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import jisph
+from jisph import Simulation
 
 RHO, G, H, DR = 1000.0, 9.81, 0.5, 0.01
 
@@ -14,7 +15,7 @@ RHO, G, H, DR = 1000.0, 9.81, 0.5, 0.01
 @pytest.fixture(scope="module")
 def long_run():
     scene = jisph.still_tank(length=1.0, depth=H, dr=DR)
-    sim = scene.simulation(chunk_steps=256)
+    sim = Simulation.from_scene(scene, chunk_steps=256)
     state = sim.advance(3.0)
     return scene, sim, state
 
