@@ -43,7 +43,7 @@ def run(dr=0.0095, dt_max=4.8e-4, evaluations=10, fit=(1, 2, 3, 4), beta0=0.94, 
     import jisph  # noqa: F401  (float64)
     from jisph import _calibrate as C
 
-    scene = C.spheric_test5(dr=dr)
+    scene = jisph.load_case("spheric_test5", **{"resolution.dr": dr}).build()
     data = C.spheric_test5_data()
     fit = tuple(int(v) for v in fit)
     sel = np.isin(data["k"], fit)
@@ -145,9 +145,10 @@ def scan(betas=(0.9, 0.94, 0.98), mus=(1e-3, 1e-2, 1e-1), dr=0.0095, dt_max=4.8e
     local fit found?"""
     import jax.numpy as jnp
 
+    import jisph
     from jisph import _calibrate as C
 
-    scene = C.spheric_test5(dr=dr)
+    scene = jisph.load_case("spheric_test5", **{"resolution.dr": dr}).build()
     data = C.spheric_test5_data()
     sel = np.isin(data["k"], fit)
     full = C.Rollout(scene, data["t"], data["x"], checkpoint="none", dt_max=dt_max,

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pathlib
 import time as _time
 from typing import Callable, Optional, Sequence
 
@@ -53,14 +54,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _geometry as geo
 from ._state import Params
 from ._validate import overturned  # noqa: F401  (public here too)
-from ._step import SceneConfig, initial_state
+from ._cases import load_case
 from ._layout import SceneBatch, stack_scenes
 from ._rollout import (CFLWarning, LevelGauge, Rollout, RolloutError, RolloutInfo,  # noqa: F401
                        BatchRollout, gauge_for, rollout, schedule, smooth_level)
-from ._scenes import Scene, bed_elevation, bed_polyline, neighbor_spec
+from ._scenes import bed_elevation, bed_polyline
 from ._data import read_csv
 from ._validate import data_points
 
@@ -468,39 +468,7 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
 
 # -- SPHERIC Test 5 (Janosi et al. 2004), wet-bed dam break --------------------------------------
 
-SPHERIC5 = dict(h0=0.15, gate=0.38, tailwater=0.038, downstream=1.5, wall_height=0.3)
 SPHERIC5_FILE = "spheric_test5_janosi_2004_d38_profiles.csv"
-
-
-def spheric_test5(dr=0.0095, params=None, geometry=None, **config_kw):
-    """Wet-bed dam break of SPHERIC Test 5 (Janosi et al. 2004, d = 38 mm).
-
-    A reservoir h0 = 0.15 m deep between the back wall (x = 0) and the gate (x = 0.38 m), a
-    tailwater 0.038 m deep downstream, a closed tank `downstream` metres past the gate
-    (1.5 m: the bore reaches about 1.0 m by t = 0.6 s, so the end wall is never felt). The
-    gate is removed at t = 0 (the experiment lifts it in a finite time; not modelled). The
-    fluid fills one lattice of spacing dr, so the depths are whole numbers of rows: with the
-    default dr = 9.5 mm the tailwater is exactly 4 rows (38 mm), the gate exactly 40 columns,
-    and the reservoir 16 rows (152 mm, +1.3 %); the depths used are in `scene.info`.
-    """
-
-    g = dict(SPHERIC5, **(geometry or {}))
-    config = SceneConfig(dr=dr, **config_kw)
-    if params is None:
-        params = Params.create(u_ref=math.sqrt(9.81 * g["h0"]))
-    params = params.astype(config.jdtype)
-    length = g["gate"] + g["downstream"]
-    poly = geo.tank(length, g["wall_height"], dr)
-    ny_res = int(round(g["h0"] / dr))
-    ny_tail = int(round(g["tailwater"] / dr))
-    nx_res = int(round(g["gate"] / dr))
-    lattice = geo.lattice_block(0.0, length, 0.0, max(ny_res, ny_tail) * dr, dr)
-    lattice = lattice[(lattice[:, 1] < ny_tail * dr) | (lattice[:, 0] < nx_res * dr)]
-    geom = geo.build([poly], geo.clear_of_walls(lattice, [poly], dr), dr)
-    spec = neighbor_spec(geom, params, config, headroom=0.5 * g["h0"])
-    info = dict(case="spheric_test5", geometry=g, reservoir_depth=ny_res * dr,
-                tailwater_depth=ny_tail * dr, gate_x=nx_res * dr)
-    return Scene(config, spec, geom, params, initial_state(geom, params, config), info=info)
 
 
 def spheric_test5_data(snapshots=None, drop_overturned=True):
@@ -520,9 +488,6 @@ def spheric_test5_data(snapshots=None, drop_overturned=True):
         keep &= np.isin(d["k"], np.asarray(snapshots))
     return dict(t=d["t_s"][keep], x=d["x_cm"][keep] / 100.0, level=d["y_cm"][keep] / 100.0,
                 k=d["k"][keep].astype(int))
-
-
-_CASES = {"spheric_test5": spheric_test5}
 
 
 def case_data_points(case, t_end: Optional[float] = None) -> dict:
@@ -556,8 +521,8 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
 
 
 def _resolve(scene_or_case):
-    if isinstance(scene_or_case, str):
-        if scene_or_case not in _CASES:
-            raise ValueError(f"unknown case {scene_or_case!r}; known: {', '.join(_CASES)}")
-        return _CASES[scene_or_case]()
+    """A scene, or the scene of the case file a name or path gives (`load_case`; a case's
+    own resolution: use ``load_case(name, **{"resolution.dr": ...}).build()`` for another)."""
+    if isinstance(scene_or_case, (str, pathlib.Path)):
+        return load_case(scene_or_case).build()
     return scene_or_case

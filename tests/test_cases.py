@@ -335,3 +335,32 @@ def test_depth_data_are_measured_above_the_bed():
         keep = (raw["x_m"] == x_gauge) & (raw["h_m"] > 2 * case.dr)
         got = pts["level"][pts["x"] == x_gauge]
         np.testing.assert_allclose(np.sort(got), np.sort(raw["h_m"][keep] + bed), atol=1e-12)
+
+
+def test_defaults_file_matches_the_code_defaults():
+    """cases/defaults.toml states the same defaults as `Params.create`, `SceneConfig` and the
+    default scheme: one value per default, checked here (issue 29)."""
+    import dataclasses
+    import inspect
+    import tomllib
+
+    from jisph._data import CASES_DIR
+    from jisph._schemes import DEFAULT_SCHEME
+    from jisph._state import Params
+    from jisph._step import SceneConfig
+
+    d = tomllib.loads((CASES_DIR / "defaults.toml").read_text())
+    sig = inspect.signature(Params.create).parameters
+    for key, value in d["physics"].items():
+        assert key in sig, f"[physics] {key}: no such Params.create argument"
+        assert sig[key].default == value, (
+            f"[physics] {key} = {value!r}, Params.create's default {sig[key].default!r}")
+    # every calibratable parameter has its default there, but u_ref (from the deepest block)
+    missing = set(sig) - set(d["physics"]) - {"cls", "u_ref", "dtype"}
+    assert not missing, f"[physics] lacks {sorted(missing)}"
+    fields = {f.name: f for f in dataclasses.fields(SceneConfig)}
+    for key, value in d["solver"].items():
+        assert key in fields, f"[solver] {key}: no such SceneConfig field"
+        assert fields[key].default == value, (
+            f"[solver] {key} = {value!r}, SceneConfig's default {fields[key].default!r}")
+    assert d["scheme"] == {"name": DEFAULT_SCHEME}

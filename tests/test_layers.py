@@ -10,8 +10,8 @@ import pytest
 
 PKG = pathlib.Path(__file__).resolve().parent.parent / "jisph"
 LAYERS = {
-    "core": ["_version", "_state", "_results", "_kernels", "_data", "_neighbors", "_operators", "_pressure",
-             "_schemes", "_stages", "_step", "_reading"],
+    "core": ["_version", "_state", "_results", "_kernels", "_data", "_neighbors", "_operators",
+             "_pressure", "_schemes", "_stages", "_step", "_reading"],
     "scenes": ["_geometry", "_scenes", "_cases", "_layout"],
     "drivers": ["_driver", "_simulate", "_ensemble", "_rollout"],
     "applications": ["_output", "_validate", "_run", "_report", "_calibrate", "__main__",
