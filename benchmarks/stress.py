@@ -25,9 +25,7 @@ Writes benchmarks/results/stress.json (and stress.png with the still-water energ
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import math
 import os
 import pathlib
 import platform
@@ -37,104 +35,8 @@ import numpy as np
 
 OUT = pathlib.Path(__file__).resolve().parent / "results"
 
-
-def jittered(scene, amplitude: float, seed: int = 0):
-    """`scene` with its fluid positions moved by up to `amplitude`·dr in x and y (uniform)."""
-    import jax.numpy as jnp
-
-    rng = np.random.default_rng(seed)
-    x = np.asarray(scene.state.position).copy()
-    fl = np.asarray(scene.state.kind) == 0
-    x[fl] += rng.uniform(-amplitude, amplitude, size=(int(fl.sum()), 2)) * scene.config.dr
-    state = scene.state.replace(position=jnp.asarray(x, scene.state.position.dtype))
-    return dataclasses.replace(scene, state=state)
-
-
-def _diagnose(scene, sim, box):
-    """NaN, wall crossing (fluid beyond the wall particle lines `box` = (x0, x1, y0)), mass,
-    CG, the state's energy."""
-    st = sim.state
-    x, u = np.asarray(st.position), np.asarray(st.velocity)
-    kind, act = np.asarray(st.kind), np.asarray(st.active)
-    fl = (kind == 0) & act
-    x0, x1, y0 = box
-    xf = x[fl]
-    crossed = int(np.sum((xf[:, 0] < x0) | (xf[:, 0] > x1) | (xf[:, 1] < y0)))
-    m = float(scene.params.rho0) * scene.config.dr ** 2
-    its = np.asarray(sim.history["cg_iterations"])
-    return dict(finite=bool(np.all(np.isfinite(x)) and np.all(np.isfinite(u))
-                            and np.all(np.isfinite(np.asarray(st.pressure)))),
-                crossed_wall=crossed, n_fluid=int(np.sum(kind == 0)),
-                n_fluid_start=int(np.sum(np.asarray(scene.state.kind) == 0)),
-                kinetic_energy=float(0.5 * m * np.sum(u[fl] ** 2)),
-                v_max=float(np.sqrt(np.max(np.sum(u[fl] ** 2, axis=1)))) if fl.any() else 0.0,
-                cg_mean=float(its.mean()) if its.size else None,
-                cg_max=int(its.max()) if its.size else None, cg_failures=int(sim.cg_failures),
-                steps=int(sim.steps), t=float(st.time))
-
-
-def still_tank(t_end=20.0, jitter=0.0, every=0.1, seed=0, dr=0.02, **config):
-    """The still tank to `t_end`: energies every `every` s and the final diagnostics."""
-    import jisph
-
-    depth, length = 0.5, 1.0
-    scene = jisph.still_tank(length=length, depth=depth, dr=dr, **config)
-    if jitter:
-        scene = jittered(scene, jitter, seed)
-    from jisph import Simulation
-    sim = Simulation.from_scene(scene, chunk_steps=128)
-    m_total = float(scene.params.rho0) * dr * dr * int(np.sum(np.asarray(scene.state.kind) == 0))
-    scale = m_total * 9.81 * depth  # M g H
-    box = (-0.5 * dr, length + 0.5 * dr, -0.5 * dr)  # the wall particle lines
-    t_s, ke, vmax = [0.0], [_diagnose(scene, sim, box)["kinetic_energy"] / scale], []
-    stop = None
-    t0 = time.perf_counter()
-    try:
-        for t in np.arange(every, t_end + 1e-9, every):
-            sim.advance(float(t))
-            d = _diagnose(scene, sim, box)
-            t_s.append(float(t))
-            ke.append(d["kinetic_energy"] / scale)
-            vmax.append(d["v_max"])
-    except jisph.SimulationError as e:
-        stop = str(e)
-    out = _diagnose(scene, sim, box)
-    out.update(t_end=t_end, jitter_dr=jitter, config=config, wall_s=time.perf_counter() - t0,
-               stopped=stop, time=t_s, ke_over_MgH=ke, v_max_series=vmax,
-               ke_max_over_MgH=float(np.max(ke)), v_max_over_sqrt_gH=float(
-                   np.max(vmax) / math.sqrt(9.81 * depth)) if vmax else 0.0,
-               last_good_state_finite=out["finite"])
-    return out
-
-
-def collapse(t_end=0.3, a_over_dr=10, cfl=0.1, dtype="float64", **config):
-    """The Martin & Moyce column (a = 0.05715 m) to `t_end`: the front and the diagnostics."""
-    import jax.numpy as jnp
-
-    import jisph
-    from jisph._scenes import front_position
-
-    a = 0.05715
-    dr = a / a_over_dr
-    tank = 15 * a
-    params = jisph.Params.create(cfl=cfl, u_ref=math.sqrt(9.81 * 2 * a),
-                                 dtype=jnp.float64 if dtype == "float64" else jnp.float32)
-    scene = jisph.column_collapse(a=a, dr=dr, tank_length=tank, params=params, dtype=dtype,
-                                  **config)
-    from jisph import Simulation
-    sim = Simulation.from_scene(scene, chunk_steps=128)
-    stop = None
-    t0 = time.perf_counter()
-    try:
-        sim.advance(t_end)
-    except jisph.SimulationError as e:
-        stop = str(e)
-    out = _diagnose(scene, sim, (-0.5 * dr, tank + 0.5 * dr, -0.5 * dr))  # the wall lines
-    out.update(cfl=cfl, dtype=dtype, a_over_dr=a_over_dr, config=config,
-               wall_s=time.perf_counter() - t0, stopped=stop,
-               front_over_a=front_position(sim.state, dr) / a, rejected=sim.rejected,
-               last_good_state_finite=out["finite"])
-    return out
+from jisph._stress import (collapse, diagnose as _diagnose, dtype_compare,  # noqa: E402,F401
+                           jittered, still_tank)
 
 
 # the still tank's scheme (`jisph.still_tank`), spelled out so the rows do not follow its defaults
@@ -178,14 +80,6 @@ def cfl_ladder(cfls=(0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.5), t_end=0.3, options
         ok = [r["cfl"] for r in runs if not r["stopped"] and not r["crossed_wall"]]
         out[name] = dict(runs=runs, largest_stable=max(ok) if ok else None)
     return out
-
-
-def dtype_compare(t_end=0.3):
-    r64 = collapse(t_end=t_end, dtype="float64")
-    r32 = collapse(t_end=t_end, dtype="float32")
-    return dict(float64=r64, float32=r32,
-                front_difference_over_a=abs(r64["front_over_a"] - r32["front_over_a"]),
-                wall_ratio_32_over_64=r32["wall_s"] / r64["wall_s"])
 
 
 def long_dam_break(dr=0.05, t_end=9.5):

@@ -11,6 +11,8 @@ Measured figures are in benchmarks/results/ (identifiability, gradient_cost, cal
 import json
 import math
 import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -284,9 +286,10 @@ def test_hard_rule_gradient_is_zero():
 def test_spheric_test5_calibration(tmp_path):
     """Fit β, μ on snapshots 1-4 of SPHERIC Test 5; the held-out snapshots 5-8 must not get
     worse (about half an hour on the 2-core CPU machine)."""
-    from benchmarks.calibrate_spheric import run
-
-    s = run(out=tmp_path, plot=False)
+    root = pathlib.Path(__file__).resolve().parent.parent
+    subprocess.run([sys.executable, "-m", "benchmarks.calibrate_spheric", "--out",
+                    str(tmp_path)], cwd=root, check=True, capture_output=True)
+    s = json.loads((tmp_path / "calibrate_spheric.json").read_text())
     assert s["misfit_fit_m"]["after"] < s["misfit_fit_m"]["before"]
     assert s["misfit_held_out_m"]["after"] <= s["misfit_held_out_m"]["before"]
 

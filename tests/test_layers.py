@@ -14,7 +14,7 @@ LAYERS = {
              "_pressure", "_schemes", "_stages", "_step", "_reading"],
     "scenes": ["_geometry", "_scenes", "_cases", "_layout"],
     "drivers": ["_driver", "_simulate", "_ensemble", "_rollout"],
-    "applications": ["_output", "_validate", "_run", "_report", "_calibrate", "__main__",
+    "applications": ["_output", "_validate", "_run", "_report", "_calibrate", "_stress", "__main__",
                      "__init__"],
 }
 RANK = {m: i for i, ms in enumerate(LAYERS.values()) for m in ms}

@@ -3,10 +3,14 @@
 (fluid particle count), kinetic energy bounded; a run pushed too far stops loudly with its
 last good state."""
 
+import pathlib
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
-from benchmarks import stress
+from jisph import _stress as stress
 
 
 @pytest.fixture(scope="module")
@@ -66,12 +70,15 @@ def test_too_large_a_step_is_rejected_and_the_run_goes_on():
     assert r["last_good_state_finite"] and r["crossed_wall"] == 0
 
 
-def test_one_command_runs_the_parts_asked_for(capsys):
+def test_one_command_runs_the_parts_asked_for():
     """`python -m benchmarks` runs the named parts in order and nothing else."""
-    from benchmarks import __main__ as everything
-
-    everything.main(["--skip", *everything.PARTS])
-    assert capsys.readouterr().out == ""
-    with pytest.raises(SystemExit):
-        everything.main(["--only"])
-    assert "needs at least one of: pareto" in capsys.readouterr().err
+    root = pathlib.Path(__file__).resolve().parent.parent
+    parts = subprocess.run([sys.executable, "-c", "from benchmarks.__main__ import PARTS; "
+                            "print(' '.join(PARTS))"], cwd=root, capture_output=True,
+                           text=True, check=True).stdout.split()
+    r = subprocess.run([sys.executable, "-m", "benchmarks", "--skip", *parts], cwd=root,
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout == "", r.stderr
+    r = subprocess.run([sys.executable, "-m", "benchmarks", "--only"], cwd=root,
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "needs at least one of: pareto" in r.stderr
