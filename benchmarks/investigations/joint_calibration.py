@@ -9,7 +9,7 @@ times; start β = 0.86, μ = 1 Pa·s. For B = 2 and 4 experiments: compile time 
 B single objectives evaluated one after the other (each compiled once), and one joint
 Levenberg-Marquardt calibration (evaluations, recovered values, wall time).
 
-    python -m benchmarks.joint_calibration [--reps 3]
+    python -m benchmarks.investigations.joint_calibration [--reps 3]
 
 Writes benchmarks/results/joint_calibration.json. Compare ratios from one run.
 """
@@ -30,7 +30,7 @@ import numpy as np
 import jisph
 from jisph import _calibrate as C
 
-OUT = pathlib.Path(__file__).resolve().parent / "results"
+OUT = pathlib.Path(__file__).resolve().parent.parent / "results"
 A, DR = 0.05, 0.05 / 7
 RATIOS = (1.0, 2.0, 1.5, 2.5)
 T_OBS = (0.02, 0.04)

@@ -7,7 +7,7 @@ tests/test_calibrate.py, and how do Adam and Gauss-Newton fare on its twin exper
 * the twin experiment (truth β = 0.94, μ = 0.1; start β = 0.86, μ ten times off, above and
   below) by the default Adam loop and by Levenberg-Marquardt; and LM at μ_true = 1e-3.
 
-    python -m benchmarks.twin_identifiability [--adam-steps 60]
+    python -m benchmarks.investigations.twin_identifiability [--adam-steps 60]
 
 Writes benchmarks/results/identifiability.json and identifiability.png.
 """
@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-OUT = pathlib.Path(__file__).resolve().parent / "results"
+OUT = pathlib.Path(__file__).resolve().parent.parent / "results"
 A = 0.05
 DR = A / 7
 T_OBS = (0.1 / 3, 0.2 / 3, 0.1)

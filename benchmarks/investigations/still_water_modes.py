@@ -1,6 +1,6 @@
 """Why still water does not stay still: the unstable modes of one linearised step.
 
-    python -m benchmarks.still_water_modes [--quick]
+    python -m benchmarks.investigations.still_water_modes [--quick]
 
 A small still tank (0.3 m x 0.2 m of water, dr = 0.02 m, 150 fluid particles) is linearised
 about its initial state: J = d(step)/d(x, u) on the fluid particles, by `jax.jacfwd` through the
@@ -29,7 +29,7 @@ import numpy as np
 
 from benchmarks._common import cpu_model
 
-OUT = pathlib.Path(__file__).resolve().parent / "results"
+OUT = pathlib.Path(__file__).resolve().parent.parent / "results"
 TANK = {"length": 0.3, "depth": 0.2, "dr": 0.02}  # m
 
 # (name, still_tank config keywords, Params overrides)

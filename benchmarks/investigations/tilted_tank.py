@@ -11,7 +11,7 @@ With `--evolve T` (default 3 s; 0: off), the fills of the first angle and of 10Â
 for T seconds, reporting the largest and median speed (the still tank's acceptance is
 v_max < 1e-3 âˆš(gH)).
 
-    python -m benchmarks.tilted_tank [--angles 0 10 20] [--evolve 3]
+    python -m benchmarks.investigations.tilted_tank [--angles 0 10 20] [--evolve 3]
 
 Writes `benchmarks/results/tilted_tank.json`.
 """
@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-RESULTS = pathlib.Path(__file__).parent / "results"
+RESULTS = pathlib.Path(__file__).resolve().parent.parent / "results"
 
 
 def scene(theta_deg: float, fill: str, dr: float = 0.02, length: float = 0.6,

@@ -15,7 +15,7 @@ the level from the particles at the snapshot times, at the measured points:
 - "kernel": the highest point of the column where the kernel sum Σ_j W(x − x_j) dr² reaches
   0.5 (a full lattice gives 1, a lone particle 0.32).
 
-    python -m benchmarks.spheric_gate [--dr 0.0038]
+    python -m benchmarks.investigations.spheric_gate [--dr 0.0038]
 
 Writes `benchmarks/results/spheric_gate.json` (about 15 min at 3.8 mm, 4 min at 7.6 mm).
 """
@@ -31,7 +31,7 @@ import warnings
 
 import numpy as np
 
-RESULTS = pathlib.Path(__file__).parent / "results"
+RESULTS = pathlib.Path(__file__).resolve().parent.parent / "results"
 GATE = {"x": 0.38, "height": 0.17, "speed": 1.5, "lift": 0.2}
 VARIANTS = {"none": {}, "gate": {"geometry.gate": GATE, "solver.clamp_negative_pressure": True}}
 
@@ -109,7 +109,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dr", type=float, default=None, help="spacing (m); default the case's")
     args = ap.parse_args(argv)
-    from ._common import cpu_model
+    from .._common import cpu_model
 
     out = []
     for name in VARIANTS:

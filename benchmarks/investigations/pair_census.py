@@ -8,7 +8,7 @@ particles (a static graph of a few partners per wall particle), and the solid ro
 per-step tables of their fluid neighbours, whose width is set by the most-exposed row of each
 block (wall line, dummies). The measured saving is in `benchmarks/specialisation.py`.
 
-    python -m benchmarks.pair_census
+    python -m benchmarks.investigations.pair_census
 
 Writes benchmarks/results/pair_census.json.
 """
@@ -25,7 +25,7 @@ import jisph
 from jisph import _kernels as K
 from jisph import _neighbors as nb
 
-OUT = pathlib.Path(__file__).resolve().parent / "results"
+OUT = pathlib.Path(__file__).resolve().parent.parent / "results"
 CASES = (("ozmen_cagatay_2014", {}), ("soares_frazao_2002", {}), ("spheric_test5", {}),
          ("koshizuka_1995", {}), ("martin_moyce_1952", {}), ("still_tank", {}))
 

@@ -11,7 +11,7 @@ Runs, each with both wall builders unless said otherwise:
 - "drain": the default tests' drain (a 22° slope, open end) to 1.5 and 4 s: particles left in
   the channel and lost through the walls.
 
-    python -m benchmarks.wall_representation [--only still hump cadam drain]
+    python -m benchmarks.investigations.wall_representation [--only still hump cadam drain]
 
 Writes `benchmarks/results/wall_representation.json` (about 35 min on 2 cores, all parts).
 """
@@ -28,7 +28,7 @@ import warnings
 
 import numpy as np
 
-RESULTS = pathlib.Path(__file__).parent / "results"
+RESULTS = pathlib.Path(__file__).resolve().parent.parent / "results"
 TESTS_DATA = pathlib.Path(__file__).parent.parent / "tests" / "data"
 WALLS = ("fitted", "lattice")
 
@@ -149,7 +149,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", choices=list(PARTS), default=list(PARTS))
     args = ap.parse_args(argv)
-    from ._common import cpu_model
+    from .._common import cpu_model
 
     path = RESULTS / "wall_representation.json"
     res = json.loads(path.read_text()) if path.exists() else {}
