@@ -187,37 +187,73 @@ def _zero_info(dtype) -> StepInfo:
                     z(jnp.int32), no, no, no)
 
 
-def make_chunk(step, n_steps: int, remat: bool = False):
-    """Scan `step` over at most `n_steps` steps towards ``t_target``.
+def make_chunk(step, n_steps: int, remat: bool = False, observe=None):
+    """Scan `step` over at most `n_steps` steps: the one time loop of every driver.
 
-    Returns ``chunk(state, nbrs, params, t_target) -> (state, nbrs, code, StepInfo[n_steps])``.
+    Towards a target time (`Simulation`, `Ensemble`): ``chunk(state, nbrs, params, t_target)
+    -> (state, nbrs, code, StepInfo[n_steps])``; the step chooses its Δt (its rule, and the
+    last steps split to land on ``t_target``).
+
+    On a fixed schedule (`Rollout`, `BatchRollout`): ``chunk(state, nbrs, params, xs=xs,
+    code=code, extra=extra) -> (state, nbrs, code, StepInfo[n_steps], extra, outs)``. `xs` is
+    a dict of per-step inputs with leading axis `n_steps`: "dt", the step's Δt (a schedule:
+    no target time), optionally "valid" (False: a no-op, e.g. the padding of a checkpointed
+    segment), and anything `observe` reads. ``observe(extra, state, info, x) -> (extra, out)``
+    runs after every scanned step, taken or not, on the state after it (observations, the
+    rollout's diagnostics); `outs` stacks its `out`. `code` continues the bit mask of an
+    earlier chunk (default 0).
+
     A step that raises a stop bit returns the state it started from (so the chunk hands back
     the last good state); the steps after it, or after the target, are no-ops (`lax.cond`).
+    `remat` checkpoints each step (`jax.checkpoint`: reverse mode stores only its input).
     """
     if remat:
         step = jax.checkpoint(step)
 
-    def chunk(state, nbrs, params, t_target):
+    def guarded(carry, params, t_target, dt=None):
+        if dt is not None:
+            carry = (carry[0].replace(dt=dt.astype(carry[0].dt.dtype)),) + tuple(carry[1:])
+        (new, nl, code), info = step(carry, params, t_target)
+        bad = (code & STOP) != 0
+        kept = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), carry[0], new)
+        info = dataclasses.replace(info, taken=info.taken & ~bad,
+                                   rejected=info.rejected & ~bad)
+        return (kept, nl, code), info
+
+    def chunk(state, nbrs, params, t_target=None, *, xs=None, code=None, extra=None):
         dtype = state.time.dtype
-        tiny = 16 * jnp.finfo(dtype).eps * jnp.maximum(1.0, jnp.abs(t_target))
         zero = _zero_info(dtype)
+        code = jnp.asarray(0, jnp.int32) if code is None else code
+        if xs is None:  # towards t_target
+            tiny = 16 * jnp.finfo(dtype).eps * jnp.maximum(1.0, jnp.abs(t_target))
 
-        def run(carry):
-            (new, nl, code), info = step(carry, params, t_target)
-            bad = (code & STOP) != 0
-            kept = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), carry[0], new)
-            info = dataclasses.replace(info, taken=info.taken & ~bad,
-                                       rejected=info.rejected & ~bad)
-            return (kept, nl, code), info
+            def body(carry, _):
+                st, _, code = carry
+                go = ((code & STOP) == 0) & (t_target - st.time > tiny)
+                return lax.cond(go, lambda c: guarded(c, params, t_target),
+                                lambda c: (c, zero), carry)
 
-        def body(carry, _):
-            st, _, code = carry
-            go = ((code & STOP) == 0) & (t_target - st.time > tiny)
-            return lax.cond(go, run, lambda c: (c, zero), carry)
+            (state, nbrs, code), infos = lax.scan(body, (state, nbrs, code), None,
+                                                  length=n_steps)
+            return state, nbrs, code, infos
 
-        (state, nbrs, code), infos = lax.scan(
-            body, (state, nbrs, jnp.asarray(0, jnp.int32)), None, length=n_steps)
-        return state, nbrs, code, infos
+        inf = jnp.asarray(jnp.inf, dtype)
+
+        def scheduled(carry, x):
+            core, ext = carry[:3], carry[3]
+            go = (core[2] & STOP) == 0
+            if "valid" in x:
+                go = go & x["valid"]
+            core, info = lax.cond(go, lambda c: guarded(c, params, inf, x["dt"]),
+                                  lambda c: (c, zero), core)
+            out = None
+            if observe is not None:
+                ext, out = observe(ext, core[0], info, x)
+            return core + (ext,), (info, out)
+
+        (state, nbrs, code, extra), (infos, outs) = lax.scan(
+            scheduled, (state, nbrs, code, extra), xs, length=n_steps)
+        return state, nbrs, code, infos, extra, outs
 
     return chunk
 

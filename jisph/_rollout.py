@@ -76,7 +76,7 @@ from jax import lax
 
 from . import _kernels as K
 from . import _neighbors as nb
-from ._driver import MemberAxis, size_tables, stack_lists, tree_take
+from ._driver import MemberAxis, make_chunk, size_tables, stack_lists, tree_take
 from ._layout import SceneBatch, stack_scenes
 from ._pressure import make_cg_solve
 from ._results import FATAL, RECOVERABLE, Code, describe
@@ -327,89 +327,68 @@ class Rollout:
     def trajectory(self, params: Params, state, nbrs):
         """``((x[S+1, F], w[S+1, F]), RolloutInfo)``: the x of the particles of
         `fluid_index` and their weights (1 active, 0 left) at each of the S observation
-        times (slot S is scratch), for the gauge. Pure, vmap- and grad-able."""
+        times (slot S is scratch), for the gauge. Pure, vmap- and grad-able. The steps are
+        the drivers' one chunk scan (`_driver.make_chunk`) on the fixed schedule."""
         dtype = state.position.dtype
-        step = self._step
         fidx = jnp.asarray(self.fluid_index)
         n_slots = len(self.times)
         rho_lat = K.lattice_density(params.h_over_dr, params.rho0)
-        inf = jnp.asarray(jnp.inf, dtype)
         fluid = state.kind == Kind.FLUID
 
         def weights_of(st):
-            s = surface_weight(st.density, rho_lat, params, self.config.free_surface)
-            return s
+            return surface_weight(st.density, rho_lat, params, self.config.free_surface)
 
-        def one(core, params, dt):
-            st, nl, code, surf = core
-            st = st.replace(dt=dt.astype(st.dt.dtype))
-            (new, nl, code), info = step((st, nl, code), params, inf)
-            s = weights_of(new)
-            live = fluid & new.active
+        def observe(extra, st, info, x):
+            """The snapshot at the step's observation slot, and the step's diagnostics."""
+            (bx, bw), surf = extra
+            s = weights_of(st)
+            live = fluid & st.active
             partial = jnp.sum(live & (s > 0) & (s < 1)).astype(jnp.int32)
             now = s < 0.5
             flipped = jnp.sum(live & (now != surf)).astype(jnp.int32)
-            diag = (new.dt, info.cg_iterations, info.v_max, partial, flipped)
-            return (new, nl, code, now), diag
+            k = x["obs"]
+            bx = lax.dynamic_update_index_in_dim(bx, st.position[fidx, 0], k, 0)
+            bw = lax.dynamic_update_index_in_dim(bw, st.active[fidx].astype(dtype), k, 0)
+            return ((bx, bw), now), (st.dt, info.cg_iterations, info.v_max, partial, flipped)
 
-        def snap(buf, core, k):
-            st = core[0]
-            x = st.position[fidx, 0]
-            w = st.active[fidx].astype(dtype)
-            bx, bw = buf
-            return (lax.dynamic_update_index_in_dim(bx, x, k, 0),
-                    lax.dynamic_update_index_in_dim(bw, w, k, 0))
-
-        zero_diag = (jnp.zeros((), dtype), jnp.zeros((), jnp.int32), jnp.zeros((), dtype),
-                     jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-
-        surf0 = weights_of(state) < 0.5
-        core0 = (state, nbrs, jnp.asarray(0, jnp.int32), surf0)
         x0 = state.position[fidx, 0]
         w0 = state.active[fidx].astype(dtype)
         # slot n_slots is the scratch slot written by steps that reach no observation time
         buf0 = (jnp.broadcast_to(x0, (n_slots + 1,) + x0.shape),
                 jnp.broadcast_to(w0, (n_slots + 1,) + w0.shape))
-        dts = jnp.asarray(self.dts, dtype)
-        obs = jnp.asarray(self.obs, jnp.int32)
+        extra0 = (buf0, weights_of(state) < 0.5)
+        xs = {"dt": jnp.asarray(self.dts, dtype), "obs": jnp.asarray(self.obs, jnp.int32)}
+        code0 = jnp.asarray(0, jnp.int32)
 
         if self.checkpoint in ("none", "step"):
-            advance = jax.checkpoint(one) if self.checkpoint == "step" else one
-
-            def body(carry, xs):
-                core, buf = carry
-                dt, k = xs
-                core, diag = advance(core, params, dt)
-                return (core, snap(buf, core, k)), diag
-
-            (core, buf), diag = lax.scan(body, (core0, buf0), (dts, obs))
+            chunk = make_chunk(self._step, self.n_steps, remat=self.checkpoint == "step",
+                               observe=observe)
+            st_end, _, code, _, (buf, _), diag = chunk(state, nbrs, params, xs=xs,
+                                                       code=code0, extra=extra0)
         else:
             seg = self.segment_length
             n_seg = int(math.ceil(self.n_steps / seg))
             pad = n_seg * seg - self.n_steps
-            valid = jnp.concatenate([jnp.ones(self.n_steps, bool), jnp.zeros(pad, bool)])
-            dts_p = jnp.concatenate([dts, jnp.full((pad,), dts[-1], dtype)])
-            obs_p = jnp.concatenate([obs, jnp.full((pad,), n_slots, jnp.int32)])
-
-            advance = jax.checkpoint(one) if self.inner_checkpoint else one
-
-            def inner(carry, xs):
-                core, buf = carry
-                dt, k, ok = xs
-                core, diag = lax.cond(ok, lambda c: advance(c, params, dt),
-                                      lambda c: (c, zero_diag), core)
-                return (core, snap(buf, core, k)), diag
+            padded = {"dt": jnp.concatenate([xs["dt"], jnp.full((pad,), xs["dt"][-1], dtype)]),
+                      "obs": jnp.concatenate([xs["obs"], jnp.full((pad,), n_slots, jnp.int32)]),
+                      "valid": jnp.concatenate([jnp.ones(self.n_steps, bool),
+                                                jnp.zeros(pad, bool)])}
+            chunk = make_chunk(self._step, seg, remat=self.inner_checkpoint, observe=observe)
 
             @jax.checkpoint
-            def segment(carry, xs):
-                return lax.scan(inner, carry, xs)
+            def segment(carry, x):
+                st, nl, code, extra = carry
+                st, nl, code, _, extra, out = chunk(st, nl, params, xs=x, code=code,
+                                                    extra=extra)
+                return (st, nl, code, extra), out
 
-            shaped = tuple(a.reshape((n_seg, seg)) for a in (dts_p, obs_p, valid))
-            (core, buf), diag = lax.scan(segment, (core0, buf0), shaped)
+            shaped = {k: v.reshape((n_seg, seg)) for k, v in padded.items()}
+            (st_end, _, code, (buf, _)), diag = lax.scan(
+                segment, (state, nbrs, code0, extra0), shaped)
             diag = tuple(d.reshape((-1,))[: self.n_steps] for d in diag)
 
-        st_end, _, code, _ = core
-        info = RolloutInfo(code, dts, diag[0], diag[1], diag[2], diag[3], diag[4], st_end.time)
+        info = RolloutInfo(code, jnp.asarray(self.dts, dtype), diag[0], diag[1], diag[2],
+                           diag[3], diag[4], st_end.time)
         return buf, info
 
     __call__ = levels
