@@ -225,8 +225,6 @@ class _Frames:
               stopped: Optional[str] = None):
 
         final = stopped is not None
-        if not final:  # the list a resumed run would build from this state
-            sim.rebuild_neighbors()
         st = sim.state
         i = len(self.frames)
         p = sim.params
@@ -234,6 +232,9 @@ class _Frames:
             p.beta) * float(lattice_density(float(p.h_over_dr), float(p.rho0)))))
         write_vtu(self.dir.frame_path(i), st.position, frame_fields(st, surface), st.active)
         arrays = state_arrays(st)
+        # the neighbour list as it is (no rebuild: a resume restores it, `restore_neighbors`)
+        arrays["nbrs_idx"] = np.asarray(sim.nbrs.idx)
+        arrays["nbrs_reference"] = np.asarray(sim.nbrs.reference_position)
         arrays.update({f"sample_{k}": np.asarray(v) for k, v in samples.items()})
         for j, (t, snap) in enumerate(sorted(snaps.items())):
             arrays.update({f"snap{j}_{k}": v for k, v in snap.items()})
@@ -267,8 +268,7 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
       resume: continue the run of `run_dir` from its last complete frame (`case` is then the
         one of ``case.json`` unless given; `t_end` may extend the run). The continued run
         gives the same result as one that was never interrupted: the frame restores the
-        state, the samples, the step history and the table capacities, and an uninterrupted
-        run rebuilds its neighbour list at every frame just as a resumed one must.
+        state, the samples, the step history, the table capacities and the neighbour list.
     """
     frame0 = None
     if resume:
@@ -406,7 +406,10 @@ def _restore(frame, sim, samples, snaps, frames, times):
         raise ValueError(f"{frame.path}: {state.n} particles, the case builds {sim.state.n}")
     sim.state = state
     n_nb, n_cell, n_pair, *n_solid = meta["capacities"]  # older frames: three entries
-    sim.rebuild_neighbors(n_nb, n_cell)
+    if "nbrs_idx" in a:  # the list the run held at the frame
+        sim.restore_neighbors(a["nbrs_idx"], a["nbrs_reference"], n_cell)
+    else:  # a frame of an older version, which rebuilt its list at every frame
+        sim.rebuild_neighbors(n_nb, n_cell)
     sim.pair_capacity = int(n_pair)
     if sim.solids is not None and n_solid and n_solid[0] is not None:
         sim.solids = sim.solids.with_capacities(n_solid[0])

@@ -157,10 +157,22 @@ class Simulation:
             f"capacities (neighbours, cell, pairs) {before} -> {after}; rerunning from the last "
             "good state (recompiles once)", CapacityWarning, stacklevel=3)
 
+    def restore_neighbors(self, idx, reference_position, cell_capacity: int) -> None:
+        """Continue with a saved neighbour list (a frame's: what an uninterrupted run holds
+        there): one allocated at the current positions, given the saved slots ``idx[N, K]``,
+        reference positions and cell capacity, so the next chunk is the one the uninterrupted
+        run compiled and the list is bit for bit its list."""
+        idx = np.asarray(idx)
+        base = nb.allocate(self.spec, self.state.position, min_capacity=idx.shape[1],
+                           min_cell_capacity=int(cell_capacity))
+        self.nbrs = dataclasses.replace(
+            base, idx=jnp.asarray(idx, base.idx.dtype),
+            reference_position=jnp.asarray(reference_position, base.reference_position.dtype),
+            max_occupancy=int(idx.shape[1]), cell_list_capacity=int(cell_capacity))
+
     def rebuild_neighbors(self, min_capacity: int = 0, min_cell_capacity: int = 0) -> None:
         """Rebuild the neighbour list from the current positions, keeping at least the current
-        (or the given) capacities. Frames do this so that a resumed run, which must build its
-        list from the saved state, continues with exactly the list an uninterrupted run has."""
+        (or the given) capacities (a resume from a frame that holds no list)."""
         self.nbrs = nb.allocate(self.spec, self.state.position,
                                 min_capacity=max(min_capacity, self.nbrs.idx.shape[1]),
                                 min_cell_capacity=max(min_cell_capacity,
