@@ -172,7 +172,7 @@ def test_bad_overrides_name_the_key(over, match):
     "measured with the flood scheme: the probes read +2.4 % and +4.3 % of rho g (H - y) at "
     "0.1 s (+2.3 / +4.0 % at 0.5 s) when the samples fall every 0.02 s, and +1.2 / +1.7 % "
     "when they fall every 0.05 s: a step shortened to land on a sample reports the part of "
-    "the pressure that restores density over a shorter Δt (decisions.md D2, Known limits)"))
+    "the pressure that restores density over a shorter Δt (decisions.md D2, docs/limitations.md)"))
 def test_probes_read_hydrostatic_pressure_in_still_water():
     """A probe in the still tank reads rho g (H - y) within 2 %: in the water (0.5, 0.25) and on
     the side wall's surface (1.0, 0.1), where its kernel covers the fluid side only; a probe
