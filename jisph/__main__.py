@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import pathlib
+import os
 import sys
 from ._cases import CaseError, available_cases, load_case
 from ._output import RunDirectory, atomic_write_text, check_output_dir, write_csv
@@ -56,7 +57,6 @@ def _overrides(args) -> dict:
 
 
 def _run(args):
-
     resume = getattr(args, "resume", None)
     if resume is not None:
         if args.case is not None or args.out is not None:
@@ -133,7 +133,6 @@ def _parse_vary(items):
 def _sweep(args):
     import numpy as np
 
-
     axes = _parse_vary(args.vary)
     try:
         case = load_case(args.case, **_overrides(args))
@@ -179,7 +178,6 @@ def _calibrate(args):
     import json
 
     import numpy as np
-
 
     names = [n.strip().removeprefix("physics.") for n in args.fit.split(",") if n.strip()]
     try:
@@ -242,7 +240,6 @@ def _calibrate(args):
 
 
 def _plot(args):
-
     out = pathlib.Path(args.outdir)
     try:
         result = load_result(out)
@@ -312,17 +309,19 @@ def main(argv=None):
     pl.add_argument("--no-animation", action="store_true")
     args = ap.parse_args(argv)
     if args.version:
-
         print(__version__)
         return 0
     if args.cmd == "list":
-
         try:
             cases = available_cases()
         except CaseError as e:
             _fail(str(e))
-        for k, v in cases.items():
-            print(f"{k:22s} {v}")
+        try:
+            for k, v in cases.items():
+                print(f"{k:22s} {v}")
+            sys.stdout.flush()
+        except BrokenPipeError:  # `jisph list | head`: the reader has gone, nothing is lost
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if args.cmd in ("run", "validate"):
         return _run(args)

@@ -206,7 +206,6 @@ class Objective:
         self.weights = None if weights is None else np.asarray(weights, float).ravel()
         self.scene, self.params0, self.parameters = scene, params0, parameters
         if multi:
-
             self.t, self.x, self.y = (np.concatenate(v) for v in zip(*points))
             self.rollout = BatchRollout(batch, [(t, x) for t, x, _ in points],
                                         shared=parameters, checkpoint=checkpoint,

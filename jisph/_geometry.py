@@ -462,7 +462,6 @@ def kernel_imbalance(points, others, dr, h):
     leaves at i, in units of that pressure's ρ0-scaled gradient. Returns ``[M, 2]``."""
     from scipy.spatial import cKDTree
 
-
     allp = np.concatenate([points, others])
     tree = cKDTree(allp)
     pairs = tree.query_ball_point(points, 2.0 * h, return_sorted=False)

@@ -447,7 +447,6 @@ def state_from_arrays(arrays: dict, dtype=None):
     """
     import jax.numpy as jnp
 
-
     missing = [k for k in STATE_FIELDS if k not in arrays]
     if missing:
         raise ValueError(f"state arrays lack {missing}")

@@ -19,7 +19,6 @@ from ._run import read_case_file
 
 
 def _provenance(result) -> list:
-
     c = result.case
     o = c["outputs"]
     lines = [f"jisph {__version__}: case {c.name} ({c.path.name}), dr = {c.dr} m, "
@@ -161,7 +160,6 @@ def _versions() -> dict:
     import platform
 
     import jax
-
 
     return dict(jisph=__version__, jax=jax.__version__, python=platform.python_version(),
                 device=str(jax.devices()[0]))
@@ -318,7 +316,6 @@ def animate(run_dir, path=None, fps: int = 8) -> pathlib.Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib import animation
-
 
     rd = RunDirectory.open(run_dir)
     case = read_case_file(rd.path)

@@ -188,7 +188,6 @@ def write_case_file(case: Case, run_dir) -> None:
     """The resolved settings of `case` as ``case.json`` in the run directory (read by resume)."""
     import json
 
-
     atomic_write_text(pathlib.Path(run_dir) / CASE_FILE, json.dumps(
         dict(name=case.name, path=str(case.path), settings=case.settings), indent=1))
 
@@ -196,7 +195,6 @@ def write_case_file(case: Case, run_dir) -> None:
 def read_case_file(run_dir) -> Case:
     """The `Case` a run directory was started with (its ``case.json``), validated again."""
     import json
-
 
     path = pathlib.Path(run_dir) / CASE_FILE
     if not path.is_file():
@@ -216,7 +214,6 @@ class _Frames:
     written last: it is what makes a frame complete."""
 
     def __init__(self, run_dir, case: Case, frames=()):
-
         self.dir = run_dir if isinstance(run_dir, RunDirectory) else RunDirectory.open(run_dir)
         self.case = case
         self.frames = [tuple(f) for f in frames]  # (t, vtu name)
