@@ -173,6 +173,11 @@ def regrow(spec, tables: Tables, code: int, positions, live=None, lists=None) ->
         new_lists = allocate_lists(spec, np.asarray(positions), live,
                                    min_capacity=after.neighbours,
                                    min_cell_capacity=after.cells)
+        # jax-md may allocate more than asked where the particles now need it: the capacities
+        # are what the lists hold
+        after = dataclasses.replace(
+            after, neighbours=max(int(nl.idx.shape[1]) for nl in new_lists),
+            cells=max(int(nl.cell_list_capacity) for nl in new_lists))
     else:
         new_lists = tables.lists if lists is None else lists
     return Tables(new_lists, after, solids)
