@@ -9,10 +9,14 @@ Exit codes: 0 success; 2 bad input (one-line reason, nothing written); 3 the sim
 from __future__ import annotations
 
 import argparse
+import json
 import math
-import pathlib
 import os
+import pathlib
 import sys
+import tomllib
+
+import numpy as np
 from ._cases import CaseError, available_cases, load_case
 from ._output import RunDirectory, atomic_write_text, check_output_dir, write_csv
 from ._run import load_result, measure_level, read_case_file, simulate
@@ -33,8 +37,6 @@ def _parse_set(items):
         key, sep, raw = item.partition("=")
         if not sep or not key:
             _fail(f"--set {item!r}: expected key=value (e.g. physics.beta=0.92)")
-        import tomllib
-
         try:  # the value is read as a TOML value: 0.92, true, "smooth"; bare words as strings
             value = tomllib.loads(f"v = {raw}")["v"]
         except tomllib.TOMLDecodeError:
@@ -107,7 +109,6 @@ def _run(args):
 
 def _parse_vary(items):
     """``name=start:stop:count`` (a linspace) or ``name=v1,v2,...`` per Params field."""
-    import numpy as np
 
     axes = {}
     for item in items or ():
@@ -131,7 +132,6 @@ def _parse_vary(items):
 
 
 def _sweep(args):
-    import numpy as np
 
     axes = _parse_vary(args.vary)
     try:
@@ -175,9 +175,6 @@ def _sweep(args):
 
 
 def _calibrate(args):
-    import json
-
-    import numpy as np
 
     names = [n.strip().removeprefix("physics.") for n in args.fit.split(",") if n.strip()]
     try:

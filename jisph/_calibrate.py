@@ -53,6 +53,7 @@ from typing import Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from ._state import Params
 from ._validate import overturned  # noqa: F401  (public here too)
@@ -306,7 +307,6 @@ class Objective:
                   ) -> CalibrationResult:
         """The optax loop of `calibrate` on this objective (start: the params0 values unless
         `start` overrides some)."""
-        import optax
 
         if isinstance(optimizer, str):
             if optimizer not in ("gauss-newton", "levenberg-marquardt"):

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _kernels as K
 from . import _neighbors as nb
@@ -299,8 +300,6 @@ class MemberAxis:
         self.n_padded = int(math.ceil(self.n / n_dev)) * n_dev
         self.pad = self.n_padded - self.n
         if self.devices is not None:
-            from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
             self.mesh = Mesh(np.asarray(self.devices), (BATCH,))
             self.sharding = NamedSharding(self.mesh, PartitionSpec(BATCH))
         else:
@@ -319,7 +318,6 @@ class MemberAxis:
         batched = jax.vmap(fn, axis_name=MEMBERS)
         if self.mesh is None:
             return jax.jit(batched) if jit else batched
-        from jax.sharding import PartitionSpec
 
         spec = PartitionSpec(BATCH)
         # check_vma=False: lax.custom_linear_solve (the CG) fails shard_map's varying-axes

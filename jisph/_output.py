@@ -31,6 +31,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import NamedTuple
 
+import jax.numpy as jnp
+import meshio
 import numpy as np
 from ._state import ParticleState
 
@@ -265,7 +267,6 @@ def write_vtu(path, position, fields: dict, active=None) -> int:
 
     Returns the number of points written.
     """
-    import meshio
 
     pos = np.asarray(position)
     if pos.ndim != 2 or pos.shape[1] not in (2, 3):
@@ -445,7 +446,6 @@ def state_from_arrays(arrays: dict, dtype=None):
     Float fields are cast to `dtype` (default: the dtype of ``arrays["position"]``, which makes
     the round trip bit-exact); kind, mirror and step become int32, active bool.
     """
-    import jax.numpy as jnp
 
     missing = [k for k in STATE_FIELDS if k not in arrays]
     if missing:

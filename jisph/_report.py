@@ -7,7 +7,9 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import platform
 
+import jax
 import numpy as np
 
 from ._output import atomic_write_text, write_csv
@@ -157,9 +159,6 @@ def _json(v):
 
 
 def _versions() -> dict:
-    import platform
-
-    import jax
 
     return dict(jisph=__version__, jax=jax.__version__, python=platform.python_version(),
                 device=str(jax.devices()[0]))

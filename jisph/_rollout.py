@@ -37,7 +37,6 @@ driver), and the differentiable level it observes.
    forward runs use it, including the neighbour list (integer indices carried, never
    differentiated) and the CG solve, which `lax.custom_linear_solve` differentiates
    implicitly (an adjoint CG solve, no unrolled iterations). Checkpointing policies:
-
      "none"  plain `lax.scan`: reverse mode stores every step's residuals (memory ∝ N steps);
      "step"  `jax.checkpoint` per step: stores each step's input carry, recomputes the step
              in the backward pass (memory ∝ N small carries, one extra forward);

@@ -11,12 +11,14 @@ sum of the fluid reaches 0.5, which ignores lone droplets and spray.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import pathlib
 import time as _time
 from typing import Callable, Optional
 
 import numpy as np
+from tqdm import tqdm
 
 from ._cases import Case, case_from_settings, load_case
 from ._results import SimulationError
@@ -186,7 +188,6 @@ CASE_FILE = "case.json"
 
 def write_case_file(case: Case, run_dir) -> None:
     """The resolved settings of `case` as ``case.json`` in the run directory (read by resume)."""
-    import json
 
     atomic_write_text(pathlib.Path(run_dir) / CASE_FILE, json.dumps(
         dict(name=case.name, path=str(case.path), settings=case.settings), indent=1))
@@ -194,7 +195,6 @@ def write_case_file(case: Case, run_dir) -> None:
 
 def read_case_file(run_dir) -> Case:
     """The `Case` a run directory was started with (its ``case.json``), validated again."""
-    import json
 
     path = pathlib.Path(run_dir) / CASE_FILE
     if not path.is_file():
@@ -220,7 +220,6 @@ class _Frames:
 
     def write(self, sim, k_sample: int, samples: dict, snaps: dict, wall_time: float,
               stopped: Optional[str] = None):
-
         final = stopped is not None
         st = sim.state
         i = len(self.frames)
@@ -316,8 +315,6 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
     frame_at = _frame_indices(times, case["run"]["frame_interval"])
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=float(t_end), initial=float(times[k_start]), unit="s sim",
                    mininterval=1.0, bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s "
                    "[{elapsed}<{remaining}{postfix}]")

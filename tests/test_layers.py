@@ -80,5 +80,28 @@ def test_no_import_cycle():
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
 
 
+# function-local imports allowed outside the package's own modules: heavy ones that most uses
+# never need (matplotlib 0.5 s and its Agg backend chosen first, scipy.spatial 0.4 s), and the
+# lazy jax-md partition import of `_neighbors` (its package __init__ costs ~10 s)
+DEFERRED = {"_report": {"matplotlib", "matplotlib.pyplot"}, "_geometry": {"scipy.spatial"},
+            "_scenes": {"scipy.spatial"},
+            "_neighbors": {"importlib", "importlib.util", "sys", "jax_md"}}
+
+
+@pytest.mark.parametrize("module", sorted(RANK))
+def test_no_other_function_local_import(module):
+    tree = ast.parse((PKG / f"{module}.py").read_text())
+    top = set(map(id, tree.body))
+    bad = []
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in top:
+            if isinstance(node, ast.ImportFrom) and node.level:
+                continue  # the package's own: test_imports_go_one_way_down
+            name = node.names[0].name if isinstance(node, ast.Import) else node.module
+            if name not in DEFERRED.get(module, ()):
+                bad.append(f"line {node.lineno}: import of {name} inside a function")
+    assert not bad, "\n".join(bad)
+
+
 def _layer(m):
     return next(k for k, v in LAYERS.items() if m in v)
