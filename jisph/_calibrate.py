@@ -63,7 +63,7 @@ from ._rollout import (CFLWarning, LevelGauge, Rollout, RolloutError, RolloutInf
                        BatchRollout, gauge_for, rollout, schedule, smooth_level)
 from ._scenes import bed_elevation, bed_polyline
 from ._data import read_csv
-from ._validate import data_points
+from ._validate import data_points, relative_error
 
 DEFAULT_BOUNDS = {"beta": (0.5, 0.99), "mu": (0.0, math.inf)}
 
@@ -119,6 +119,10 @@ class CalibrationResult:
       n_steps: time steps per rollout; wall_time: seconds for the whole loop.
       levels_before, levels_after: simulated levels at the data points (m).
       evaluations: rollouts (with gradient or Jacobian) the loop ran.
+      jacobian_before, jacobian_after: Gauss-Newton only (None with optax): the Jacobian in
+        θ ``{name: [M]}`` of the weighted residuals at the start and the returned values,
+        and residuals_before, residuals_after those residuals [M] (loss = Σ r²); what
+        `Objective.identifiability` reads instead of evaluating them again.
     """
 
     values: dict
@@ -137,6 +141,10 @@ class CalibrationResult:
     levels_before: np.ndarray
     levels_after: np.ndarray
     evaluations: int = 0
+    jacobian_before: Optional[dict] = None
+    jacobian_after: Optional[dict] = None
+    residuals_before: Optional[np.ndarray] = None
+    residuals_after: Optional[np.ndarray] = None
 
 
 def as_points(data):
@@ -296,6 +304,48 @@ class Objective:
         return (float(np.sum(r * r)), r, {n: np.asarray(jac[n]) for n in self.parameters},
                 np.asarray(lv), info)
 
+    def identifiability(self, result: CalibrationResult) -> dict:
+        """`identifiability` at the start and at the calibrated values of `result`:
+        ``{"start": report, "calibrated": report}``.
+
+        Reuses the Jacobians a Gauss-Newton run formed (`CalibrationResult.jacobian_before`,
+        `jacobian_after`); after an optax run, which forms none, it evaluates them (two
+        forward-mode rollouts with one tangent per parameter). Points of weight 0 (held out
+        of the fit) are left out. The residuals are whitened, √(Σw) r_p = √w_p (level −
+        measured) (m), so σ is the RMS misfit (dof-corrected) and JᵀJ the sum over the
+        points. Each report holds ``values``, ``standard_errors`` (natural units, linearised:
+        se_θ · dv/dθ), ``theta`` (`identifiability` in the optimiser's θ) and ``relative``
+        (in d ln v: J scaled by v / (dv/dθ); None where a value is 0), whose eigenvalues and
+        direction errors read as relative changes (0.01 = 1 %).
+        """
+        start = {n: float(result.value_history[n][0]) for n in self.parameters}
+        out = {}
+        for key, values, jac, r in (
+                ("start", start, result.jacobian_before, result.residuals_before),
+                ("calibrated", result.values, result.jacobian_after, result.residuals_after)):
+            theta = self.theta(values)
+            if jac is None:
+                _, r, jac, _, _ = self.residual_jacobian(theta, f"identifiability ({key})")
+            out[key] = self._identifiability_at(theta, r, jac)
+        return out
+
+    def _identifiability_at(self, theta, r, jac) -> dict:
+        names = self.parameters
+        w = np.ones(len(self.y)) if self.weights is None else self.weights
+        keep, scale = w > 0, math.sqrt(float(np.sum(w)))
+        jm = np.stack([np.asarray(jac[n], float) for n in names], axis=1)[keep] * scale
+        rr = np.asarray(r, float)[keep] * scale
+        rcond = max(jm.shape) * float(np.finfo(self.rollout.dtype).eps)
+        vals = self.values(theta)
+        dv = np.array([float(jax.grad(self.transforms[n].forward)(theta[n])) for n in names])
+        in_theta = identifiability(jm, rr, names, rcond)
+        v = np.array([vals[n] for n in names])
+        relative = (identifiability(jm * (v / dv), rr, names, rcond) if np.all(v != 0)
+                    else None)
+        return dict(values=vals, standard_errors=dict(zip(
+            names, (in_theta["standard_errors"] * np.abs(dv)).tolist())),
+            theta=in_theta, relative=relative)
+
     def _natural(self, theta, g):
         # chain rule: dL/dv = (dL/dθ) / (dv/dθ)
         return {n: g[n] / float(jax.grad(self.transforms[n].forward)(theta[n]))
@@ -344,7 +394,7 @@ class Objective:
 
         def record(theta, loss, r, jac, lv, it, tag):
             g_theta = {n: 2.0 * float(np.dot(jac[n], r)) for n in parameters}
-            hist.record(theta, loss, g_theta, lv, it, "evaluation", tag)
+            hist.record(theta, loss, g_theta, lv, it, "evaluation", tag, jacobian=(jac, r))
 
         loss, r, jac, lv, _ = self.residual_jacobian(theta, "calibration start")
         record(theta, loss, r, jac, lv, 0, "start")
@@ -389,14 +439,17 @@ class _History:
         self.loss, self.levels = [], []
         self.values = {n: [] for n in names}
         self.grads = {n: [] for n in names}
+        self.jacobians = []
         self.t0 = _time.perf_counter()
 
-    def record(self, theta, loss, g_theta, levels, it, label, tag=None):
-        """Record an iterate; returns its gradient in the parameters' natural units."""
+    def record(self, theta, loss, g_theta, levels, it, label, tag=None, jacobian=None):
+        """Record an iterate (with ``jacobian = (J, r)`` where the loop formed them); returns
+        its gradient in the parameters' natural units."""
         obj = self.objective
         vals, grads = obj.values(theta), obj._natural(theta, g_theta)
         self.loss.append(loss)
         self.levels.append(levels)
+        self.jacobians.append(jacobian)
         for n in obj.parameters:
             self.values[n].append(vals[n])
             self.grads[n].append(grads[n])
@@ -414,6 +467,7 @@ class _History:
         obj, loss = self.objective, self.loss
         best = int(np.argmin(loss))
         values = {n: self.values[n][best] for n in obj.parameters}
+        (j0, r0), (j1, r1) = (self.jacobians[i] or (None, None) for i in (0, best))
         return CalibrationResult(
             values=values, params=obj.params(values), loss_history=np.asarray(loss),
             value_history={n: np.asarray(v) for n, v in self.values.items()},
@@ -423,7 +477,8 @@ class _History:
             loss_before=loss[0], loss_after=loss[best], best_iteration=best,
             n_steps=obj.rollout.n_steps, wall_time=_time.perf_counter() - self.t0,
             levels_before=self.levels[0], levels_after=self.levels[best],
-            evaluations=evaluations)
+            evaluations=evaluations, jacobian_before=j0, jacobian_after=j1,
+            residuals_before=r0, residuals_after=r1)
 
 
 def calibrate(scene_or_case, data, params0: Optional[Params] = None,
@@ -465,6 +520,176 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
     return obj.calibrate(optimizer, steps, progress, learning_rate)
 
 
+# -- identifiability and the held-out split (issue 31) ----------------------------------------
+
+def identifiability(jac, residuals, names: Optional[Sequence[str]] = None,
+                    rcond: Optional[float] = None) -> dict:
+    """What a least-squares fit can tell about its parameters, from its Jacobian.
+
+    The linearised model r(p + δ) ≈ r + J δ with independent residual errors of equal
+    variance σ² (weighted residuals: √w_p times the misfit) gives
+
+        JᵀJ = V diag(λ) Vᵀ                      (λ descending; the Gauss-Newton Hessian / 2)
+        σ² = rᵀr / (M − rank)                    (the residual variance, M points)
+        C = σ² (JᵀJ)⁺                            (covariance; ⁺ the pseudo-inverse)
+        se_i = √C_ii,  ρ_ij = C_ij / √(C_ii C_jj)
+
+    An eigenvector v_k is a combination of the parameters; the data fix it to ±σ/√λ_k (one
+    standard deviation). A λ_k at or below the rank tolerance (singular values of J below
+    `rcond` · the largest) is a combination the data cannot see: the rank is deficient, the
+    standard errors of the parameters that enter it are infinite, and the correlations come
+    from the pseudo-inverse (two exactly collinear parameters: ρ = ±1). The report is
+    independent of a common scale of J and r (the covariance is), so J and r may be weighted
+    by any constant.
+
+    Pure numpy. J is decomposed by an SVD rather than forming JᵀJ: λ = s² (s the singular
+    values of J) is then resolved down to about eps² · λ_max, where an eigensolver of JᵀJ
+    loses what is below eps · λ_max.
+
+    Args:
+      jac: [M, P] Jacobian of the residuals w.r.t. the P parameters.
+      residuals: [M] residuals at the linearisation point (for σ²).
+      names: P parameter names (default "p0", "p1", ...).
+      rcond: rank tolerance on the singular values of J relative to the largest (default
+        max(M, P) · float64 eps, numpy's `matrix_rank` rule).
+
+    Returns a dict: names, points (M), rank, rank_deficient, eigenvalues [P] (of JᵀJ,
+    descending), eigenvectors [P][P] (row k = v_k, its largest component positive),
+    direction_errors [P] (σ/√λ_k; inf where λ_k is below the tolerance), condition_number
+    (λ_max/λ_min; inf when singular), sigma (√σ², nan when M ≤ rank), standard_errors [P]
+    (inf for a parameter in an unseen combination, nan without σ), correlation [P][P] (nan
+    for a parameter with no effect at all).
+
+    Example:
+      >>> r = identifiability(np.array([[1.0, 1.0], [1.0, 0.0], [0.0, 1.0]]), np.zeros(3))
+      >>> r["eigenvalues"]   # JᵀJ = [[2, 1], [1, 2]]
+      array([3., 1.])
+    """
+    jm = np.asarray(jac, float)
+    r = np.asarray(residuals, float).ravel()
+    if jm.ndim != 2 or jm.shape[0] != r.size:
+        raise ValueError(f"jac must be [M, P] with M = {r.size} residuals, got {jm.shape}")
+    m, p = jm.shape
+    names = [f"p{i}" for i in range(p)] if names is None else list(names)
+    if len(names) != p:
+        raise ValueError(f"{len(names)} names for {p} parameters")
+    if not (np.all(np.isfinite(jm)) and np.all(np.isfinite(r))):
+        raise ValueError("the Jacobian or the residuals are not finite")
+    rcond = max(m, p) * np.finfo(float).eps if rcond is None else float(rcond)
+    padded = np.vstack([jm, np.zeros((max(p - m, 0), p))])  # M < P: V still P × P
+    _, s, vt = np.linalg.svd(padded, full_matrices=False)
+    seen = s > rcond * s[0] if s.size and s[0] > 0 else np.zeros(p, bool)
+    rank = int(np.count_nonzero(seen))
+    lam = s * s
+    vt = vt * np.where(vt[np.arange(p), np.argmax(np.abs(vt), axis=1)] < 0, -1.0, 1.0)[:, None]
+    dof = m - rank
+    sigma2 = float(r @ r) / dof if dof > 0 else math.nan
+    inv = np.where(seen, 1.0 / np.where(seen, lam, 1.0), 0.0)
+    pinv = (vt.T * inv) @ vt  # (JᵀJ)⁺
+    d = np.diag(pinv).copy()
+    unseen = vt[~seen]  # rows: the combinations the data cannot see
+    touches = (np.max(np.abs(unseen), axis=0) > 1e-8 if unseen.size
+               else np.zeros(p, bool))
+    se = np.where(touches, math.inf, np.sqrt(sigma2 * d))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = pinv / np.sqrt(np.outer(d, d))
+    corr[np.outer(d, d) <= 0] = math.nan
+    np.fill_diagonal(corr, np.where(d > 0, 1.0, math.nan))
+    corr = np.clip(corr, -1.0, 1.0)
+    with np.errstate(divide="ignore"):
+        direction = np.where(seen, math.sqrt(sigma2) / np.sqrt(np.where(seen, lam, 1.0)),
+                             math.inf)
+    cond = float(lam[0] / lam[-1]) if rank == p and p else math.inf
+    return dict(names=names, points=m, rank=rank, rank_deficient=rank < p, eigenvalues=lam,
+                eigenvectors=vt, direction_errors=direction, condition_number=cond,
+                sigma=math.sqrt(sigma2), standard_errors=se, correlation=corr)
+
+
+HOLDOUT_FORMS = ("t=T1,T2,... (snapshot times in the data)", "t>T or t<T (a time window)",
+                 "x=X1,X2,... (gauge or station positions in the data)",
+                 "x>X or x<X (a reach)")
+
+
+def parse_holdout(spec: str):
+    """``(variable, operator, values)`` of one --holdout SPEC: "t=0.3,0.5", "t>1.2",
+    "t<0.4", "x=1.5,2.0", "x>0.6", "x<0.6" (s, m). Raises ValueError naming the problem and
+    the allowed forms (`HOLDOUT_FORMS`)."""
+    allowed = "allowed: " + "; ".join(HOLDOUT_FORMS)
+    text = str(spec).strip().replace(" ", "")
+    at = [i for i, c in enumerate(text) if c in "=<>"]
+    if not at:
+        raise ValueError(f"--holdout {spec!r}: no '=', '>' or '<'; {allowed}")
+    var, op, raw = text[:at[0]], text[at[0]], text[at[0] + 1:]
+    if var not in ("t", "x"):
+        raise ValueError(f"--holdout {spec!r}: {var!r} is not t or x; {allowed}")
+    items = raw.split(",") if op == "=" else [raw]
+    values = []
+    for item in items:
+        try:
+            v = float(item)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v):
+            raise ValueError(f"--holdout {spec!r}: {item!r} is not a (finite) number; "
+                             f"{allowed}")
+        values.append(v)
+    return var, op, tuple(values)
+
+
+def _listing(v, unit):
+    u = np.unique(v)
+    if u.size <= 12:
+        return ", ".join(f"{a:g}" for a in u) + f" {unit}"
+    return f"{u.size} values from {u[0]:g} to {u[-1]:g} {unit} (use a window, e.g. > or <)"
+
+
+def holdout_mask(specs, t, x, atol: float = 1e-9) -> np.ndarray:
+    """Which points ``(t[M], x[M])`` the --holdout SPECs (`parse_holdout`; several: their
+    union) hold out of the fit: True = held out. "=" matches values present in the data
+    (within `atol`), ">" and "<" are strict. Raises ValueError when a listed value is not in
+    the data (naming the data's values), when a SPEC selects no point, or when the fit or
+    the held-out set would be empty. No SPEC: nothing is held out."""
+    t, x = np.asarray(t, float), np.asarray(x, float)
+    specs = [specs] if isinstance(specs, str) else list(specs)
+    mask = np.zeros(t.shape, bool)
+    for spec in specs:
+        var, op, values = parse_holdout(spec)
+        col, unit = (t, "s") if var == "t" else (x, "m")
+        name = "times" if var == "t" else "positions"
+        if op == "=":
+            sel = np.zeros(col.shape, bool)
+            for v in values:
+                hit = np.abs(col - v) <= atol
+                if not hit.any():
+                    raise ValueError(f"--holdout {spec!r}: no data point at {var} = {v:g} "
+                                     f"{unit}; the data's {name}: {_listing(col, unit)}")
+                sel |= hit
+        else:
+            sel = col > values[0] if op == ">" else col < values[0]
+            if not sel.any():
+                raise ValueError(f"--holdout {spec!r} holds out no point; the data's {name}: "
+                                 f"{_listing(col, unit)}")
+        mask |= sel
+    if mask.all():
+        raise ValueError(f"--holdout {', '.join(specs)} holds out all {mask.size} points: "
+                         "nothing is left to fit")
+    return mask
+
+
+def misfit_summary(computed, measured, bed=0.0) -> dict:
+    """RMS level misfit (m) and eq. (22) error (`_validate.relative_error`, a fraction, of
+    the depth above `bed`: a level's own value on the flat-bed tables, the depth for "depth"
+    data, as `_validate.compare` has it) of levels at measured points: ``dict(points,
+    rms_m, eq22_mean, eq22_max)`` (nan without points)."""
+    c, y = np.asarray(computed, float), np.asarray(measured, float)
+    b = np.broadcast_to(np.asarray(bed, float), y.shape)
+    if y.size == 0:
+        return dict(points=0, rms_m=math.nan, eq22_mean=math.nan, eq22_max=math.nan)
+    err = relative_error(c - b, y - b)
+    return dict(points=int(y.size), rms_m=float(np.sqrt(np.mean((c - y) ** 2))),
+                eq22_mean=float(err.mean()), eq22_max=float(err.max()))
+
+
 # -- SPHERIC Test 5 (Janosi et al. 2004), wet-bed dam break --------------------------------------
 
 SPHERIC5_FILE = "spheric_test5_janosi_2004_d38_profiles.csv"
@@ -491,20 +716,24 @@ def spheric_test5_data(snapshots=None, drop_overturned=True):
 
 def case_data_points(case, t_end: Optional[float] = None) -> dict:
     """The measured levels a case lists (``[outputs] data`` of kind "level", "depth" and
-    "profiles") as calibration points ``dict(t, x, level, source)`` (s, m, m), with the
-    selection of `_validate.compare`: t ≤ t_end (and the entry's t_max), x inside the channel
-    (and ≤ x_max), "level" and "depth" depths > 2 dr (a depth becomes a level: + the bed
-    elevation at x); overturned parts of digitised profiles are dropped (the smooth level is
-    a depth). Raises ValueError naming the case when nothing is left."""
+    "profiles") as calibration points ``dict(t, x, level, source, bed)`` (s, m, m, file
+    name, m), with the selection of `_validate.compare`: t ≤ t_end (and the entry's t_max),
+    x inside the channel (and ≤ x_max), "level" and "depth" depths > 2 dr (a depth becomes a
+    level: + the bed elevation at x, which ``bed`` holds, 0 for the other kinds, so that
+    eq. (22) divides by the measured quantity, `misfit_summary`); overturned parts of
+    digitised profiles are dropped (the smooth level is a depth). Raises ValueError naming
+    the case when nothing is left."""
 
     t_end = case.t_end if t_end is None else float(t_end)
-    ts, xs, ys, src = [], [], [], []
+    ts, xs, ys, src, beds = [], [], [], [], []
     for entry in case["outputs"]["data"]:
         if entry["kind"] not in ("level", "depth", "profiles"):
             continue
         t, x, y = data_points(case, entry, t_end, drop_overturned=True)
-        if entry["kind"] == "depth":
-            y = y + bed_elevation(bed_polyline(case), x)
+        bed = (bed_elevation(bed_polyline(case), x) if entry["kind"] == "depth"
+               else np.zeros_like(x))
+        y = y + bed
+        beds.append(bed)
         ts.append(t)
         xs.append(x)
         ys.append(y)
@@ -516,7 +745,7 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
                          f"to t = {t_end:g} s (its data kinds: {', '.join(kinds)}; calibration "
                          "needs 'level', 'depth' or 'profiles' data)")
     return dict(t=np.concatenate(ts), x=np.concatenate(xs), level=np.concatenate(ys),
-                source=np.asarray(src))
+                source=np.asarray(src), bed=np.concatenate(beds))
 
 
 def _resolve(scene_or_case):
