@@ -22,7 +22,8 @@ from ._output import RunDirectory, atomic_write_text, check_output_dir, write_cs
 from ._run import load_result, measure_level, read_case_file, simulate
 from ._report import animate, plot_result, summary_line, write_outputs
 from ._ensemble import grid_points, params_grid, simulate_batch
-from ._calibrate import Objective, RolloutError, case_data_points
+from ._calibrate import (Objective, RolloutError, case_data_points, holdout_mask,
+                         misfit_summary)
 from ._version import __version__
 
 
@@ -185,6 +186,10 @@ def _calibrate(args):
         case, scene = cases[0], scenes[0]
         data = {k: np.concatenate([d[k] for d in datas]) for k in datas[0]}
         experiment = np.concatenate([np.full(len(d["t"]), i) for i, d in enumerate(datas)])
+        # held-out points stay in the rollout (their levels come with every evaluation) with
+        # weight 0: they add nothing to the loss, its gradient or the Jacobian
+        held = holdout_mask(args.holdout or [], data["t"], data["x"])
+        weights = (~held).astype(float) if held.any() else None
         kw = {} if args.dt_max is None else dict(dt_max=args.dt_max)
         if args.optimizer not in ("gauss-newton", "adam"):
             raise ValueError(f"--optimizer {args.optimizer!r}; allowed: gauss-newton, adam")
@@ -195,7 +200,7 @@ def _calibrate(args):
         # several cases: one joint objective through the batched rollout (`_rollout.BatchRollout`)
         obj = Objective(scenes if len(scenes) > 1 else scene,
                         datas if len(scenes) > 1 else data, scene.params, names,
-                        checkpoint=args.checkpoint, rollout_kwargs=kw)
+                        checkpoint=args.checkpoint, weights=weights, rollout_kwargs=kw)
     except (CaseError, ValueError, FileExistsError) as e:
         _fail(str(e))
 
@@ -203,6 +208,7 @@ def _calibrate(args):
         res = obj.calibrate("gauss-newton" if args.optimizer == "gauss-newton" else None,
                             steps=args.steps, progress=not args.quiet,
                             learning_rate=args.learning_rate)
+        ident = obj.identifiability(res)
     except RolloutError as e:
         _fail(f"the rollout failed: {e}", 3)
     out.mkdir(parents=True, exist_ok=True)
@@ -219,21 +225,87 @@ def _calibrate(args):
                    value_history={k: np.asarray(v).tolist() for k, v in
                                   res.value_history.items()},
                    wall_s=round(res.wall_time, 2))
-    atomic_write_text(out / "calibration.json", json.dumps(summary, indent=2))
+    split = dict(spec=list(args.holdout or []))
+    for key, sel in (("fit", ~held), ("held_out", held)):
+        before, after = (misfit_summary(lv[sel], data["level"][sel], data["bed"][sel])
+                         for lv in (res.levels_before, res.levels_after))
+        split[key] = None if not sel.any() else dict(
+            points=before["points"], rms_before_m=before["rms_m"], rms_after_m=after["rms_m"],
+            eq22_mean_before=before["eq22_mean"], eq22_mean_after=after["eq22_mean"],
+            eq22_max_before=before["eq22_max"], eq22_max_after=after["eq22_max"])
+    summary.update(fit_points=int(np.count_nonzero(~held)), holdout=split,
+                   identifiability=ident)
+    atomic_write_text(out / "calibration.json", json.dumps(_plain(summary), indent=2))
     write_csv(out / "calibration.csv",
               dict(experiment=experiment, t_s=data["t"], x_m=data["x"],
                    measured_m=data["level"], before_m=res.levels_before,
-                   after_m=res.levels_after),
+                   after_m=res.levels_after, holdout=held.astype(int)),
               [f"jisph calibrate {label}: {', '.join(names)} by {args.optimizer}; "
                f"smooth level (area per length) at the measured points",
                "experiment: " + ", ".join(f"{i} = {c.name}" for i, c in enumerate(cases)),
+               "holdout: 1 = held out of the fit ("
+               + (", ".join(args.holdout) if args.holdout else "no --holdout") + "), 0 = fitted",
                "sources: " + ", ".join(sorted(set(data["source"].tolist())))],
               {"t_s": "s", "x_m": "m", "measured_m": "m", "before_m": "m", "after_m": "m"})
     vals = ", ".join(f"{k} {start[k]:.6g} -> {v:.6g}" for k, v in res.values.items())
     print(f"{label}: {vals}; RMS misfit {1e3 * res.misfit_before:.2f} -> "
-          f"{1e3 * res.misfit_after:.2f} mm over {len(data['t'])} points "
+          f"{1e3 * res.misfit_after:.2f} mm over the {np.count_nonzero(~held)} fitted points "
           f"({res.evaluations} rollouts of {res.n_steps} steps, {res.wall_time:.0f} s) -> {out}")
+    for key, what in (("fit", "fitted"), ("held_out", "held out")):
+        e = split[key]
+        if e is not None:
+            print(f"  {what:8s} {e['points']:4d} points: RMS {1e3 * e['rms_before_m']:.2f} -> "
+                  f"{1e3 * e['rms_after_m']:.2f} mm, eq. (22) mean "
+                  f"{100 * e['eq22_mean_before']:.1f} -> {100 * e['eq22_mean_after']:.1f} %")
+    print("\n".join(_identifiability_lines(ident)))
     return 0
+
+
+def _plain(v):
+    """JSON-ready: arrays as lists, numpy scalars as Python numbers, inf and nan as null."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_plain(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
+    if isinstance(v, (np.bool_, bool)):
+        return bool(v)
+    if isinstance(v, (np.integer, int)):
+        return int(v)
+    if isinstance(v, (np.floating, float)):
+        return float(v) if math.isfinite(v) else None
+    return v
+
+
+def _identifiability_lines(ident) -> list:
+    """The identifiability report as a short table: the eigen-directions of JᵀJ (in relative
+    changes d ln v where every value is non-zero, else in the optimiser's θ), what the data
+    fix each to, the condition number, the standard errors and the correlations."""
+    lines = []
+    for key, what in (("start", "the start"), ("calibrated", "the calibrated values")):
+        rep = ident[key]
+        rel = rep["relative"] is not None
+        r = rep["relative"] if rel else rep["theta"]
+        names, vals, se = r["names"], rep["values"], rep["standard_errors"]
+        ses = ", ".join(f"{n} = {vals[n]:.4g} ± {se[n]:.2g}" for n in names)
+        corr = "; ".join(f"{names[i]},{names[j]} {r['correlation'][i][j]:+.3f}"
+                         for i in range(len(names)) for j in range(i + 1, len(names)))
+        unit = "d ln(value)" if rel else "theta (optimiser)"
+        head = (f"identifiability at {what} ({r['points']} fitted points, residual σ = "
+                f"{1e3 * r['sigma']:.2f} mm, condition number of JᵀJ in {unit} "
+                f"{r['condition_number']:.3g}" + (", RANK DEFICIENT" if r["rank_deficient"]
+                                                 else "") + ")")
+        if key == "start":  # one line; the table is the calibrated values'
+            lines.append(f"{head}: {ses}" + (f"; correlation {corr}" if corr else ""))
+            continue
+        lines.append(head + ":")
+        lines.append(f"  {'combination of ' + unit:40s}  the data fix it to ±1σ")
+        for vec, err in zip(r["eigenvectors"], r["direction_errors"]):
+            combo = " ".join(f"{c:+.3f} {n}" for c, n in zip(vec, names))
+            fixed = ("not at all (unseen)" if math.isinf(err) else "n/a (no residual dof)"
+                     if math.isnan(err) else f"{100 * err:.3g} %" if rel else f"{err:.3g}")
+            lines.append(f"  {combo:40s}  {fixed}")
+        lines.append(f"  {ses}" + (f"; correlation {corr}" if corr else ""))
+    return lines
 
 
 def _plot(args):
@@ -290,6 +362,10 @@ def main(argv=None):
     ca.add_argument("case", nargs="+")
     ca.add_argument("--out", required=True)
     ca.add_argument("--fit", default="beta,mu", help="comma-separated Params fields")
+    ca.add_argument("--holdout", action="append", metavar="SPEC",
+                    help="points held out of the fit and reported apart: t=T1,T2 (snapshot "
+                    "times in the data), t>T or t<T, x=X1,X2 (stations in the data), x>X or "
+                    "x<X; repeatable (union)")
     ca.add_argument("--optimizer", default="gauss-newton", help="gauss-newton or adam")
     ca.add_argument("--steps", type=int, default=8, help="iterations")
     ca.add_argument("--learning-rate", type=float, default=0.1, help="for adam")
