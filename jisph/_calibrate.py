@@ -23,6 +23,10 @@ Three layers, each usable on its own:
    rollouts (measured on the twin experiment of the tests: 8 evaluations to round-off, where Adam at
    lr = 0.1 is not within the tolerance after 40; benchmarks/results/identifiability.json).
 
+4. `identifiability` (what the data fix: eigen-directions of JᵀJ, standard errors,
+   correlations; `Objective.identifiability` at the start and the calibrated values) and the
+   held-out split (`holdout_mask` of --holdout SPECs, `misfit_summary`), docs/decisions.md D8.
+
 Limits (measured). The gradients are exact for the discrete model (central differences agree
 to 1e-7 on the 183-step collapse of the tests), but the loss can be rough on small scales:
 on a finer collapse (a/dr = 10, 321 steps) at β = 0.95 the gradient −2.04e-5 is confirmed by
