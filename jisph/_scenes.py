@@ -79,10 +79,14 @@ def fluid_rows(kind):
 
 
 def case_params(case, depth: float, dtype):
-    """`Params` of a case's [physics], with u_ref = sqrt(g·depth) (1 without gravity); a bad
-    value is a `CaseError` naming the case file."""
+    """`Params` of a case's [physics], with u_ref = sqrt(g·depth) (1 without gravity) and
+    gate_speed = geometry.gate.speed where the case has a gate (a parameter described with the
+    gate, decisions.md D10); a bad value is a `CaseError` naming the case file."""
 
     phys = dict(case["physics"])
+    gate = case["geometry"].get("gate")
+    if gate:
+        phys["gate_speed"] = gate["speed"]
     try:
         return Params.create(u_ref=math.sqrt(phys["g"] * depth) if phys["g"] > 0 else 1.0,
                              dtype=dtype, **phys)
@@ -346,8 +350,7 @@ def channel_scene(case) -> Scene:
                           "filled", GeometryWarning, stacklevel=2)
         geom = geo.add_body(geom, gate)
         gg = g["gate"]
-        solver["gate"] = (tuple(int(i) for i in np.nonzero(geom.moving)[0]), gg["speed"],
-                          gg["lift"] / gg["speed"])
+        solver["gate"] = (tuple(int(i) for i in np.nonzero(geom.moving)[0]), gg["lift"])
     depth = max(f["level"] for f in g["fluid"])
     try:
         probe = SceneConfig(dr=dr, **solver)

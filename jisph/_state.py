@@ -112,6 +112,10 @@ class Params:
       u_ref: velocity floor (m/s) in eq. (10), guarding v_max = 0 at start; typically sqrt(g H).
       shift_coefficient: A of the particle shift δr = −A h |u| Δt ∇C (Skillen et al. 2013:
         A ≈ 1-6; decisions.md D4).
+      gate_speed: lifting speed (m/s) of the scene's gate (`SceneConfig.gate`): it rises at
+        this speed from t = 0 until it has risen its static `lift`, at t = lift / gate_speed.
+        A case takes it from `geometry.gate.speed` (like u_ref from the depth, it is not a
+        [physics] key); without a gate it does nothing (decisions.md D10).
     """
 
     beta: Array
@@ -126,6 +130,7 @@ class Params:
     u_ref: Array
     shift_coefficient: Array
     density_relaxation: Array
+    gate_speed: Array
 
     @classmethod
     def create(
@@ -143,6 +148,7 @@ class Params:
         u_ref=1.0,
         shift_coefficient=2.0,
         density_relaxation=1.0,
+        gate_speed=1.0,
         dtype=jnp.float64,
     ) -> "Params":
         """Build `Params` from floats with the paper's defaults (section 3 and 5)."""
@@ -151,6 +157,7 @@ class Params:
             eta_over_h=eta_over_h, surface_width=surface_width,
             source_relaxation=source_relaxation, u_ref=u_ref,
             shift_coefficient=shift_coefficient, density_relaxation=density_relaxation,
+            gate_speed=gate_speed,
         )
         for name, v in values.items():
             try:
@@ -169,6 +176,7 @@ class Params:
         if float(shift_coefficient) < 0:
             raise ValueError(f"Params.shift_coefficient must be >= 0, got {shift_coefficient!r}")
         _check_positive("density_relaxation", density_relaxation)
+        _check_positive("gate_speed", gate_speed)
         if float(mu) < 0:
             raise ValueError(f"Params.mu must be >= 0, got {mu!r}")
         if float(g) < 0:

@@ -90,10 +90,12 @@ class SceneConfig:
         the Δt (StepInfo.rejected); with eq. (10) it stops the run (STEP_TOO_LARGE).
       skin: jax-md dr_threshold in dr.
       dt_max: upper bound of Δt (s), or None.
-      gate: ``(rows, speed, t_stop)``: the solid particles `rows` (the wall and dummy lines of
-        a gate, `_geometry.add_body`) move upwards at `speed` (m/s) from t = 0 until `t_stop`
-        (s). Their velocity enters the viscous term, the PPE source and the wall guard as that
-        of a moving wall; their pairs with the other solids are left out. None: no gate.
+      gate: ``(rows, lift)``: the solid particles `rows` (the wall and dummy lines of a gate,
+        `_geometry.add_body`) move upwards at `Params.gate_speed` from t = 0 until they have
+        risen `lift` (m), at t = lift / gate_speed (the speed is a parameter, the rows and the
+        lift are scene data: decisions.md D10). Their velocity enters the viscous term, the
+        PPE source and the wall guard as that of a moving wall; their pairs with the other
+        solids are left out. None: no gate.
       bed_polyline: ``(xs, ys, x_lo, x_hi)``: the bed surface as a polyline that is a function
         of x, and the end-wall faces (x_hi None for an open end), for the scheme's bed guard.
         None: the scene has no such bed and the guard does not run.
@@ -162,11 +164,13 @@ class SceneConfig:
         if self.open_end_x is not None and self.park is None:
             raise ValueError("SceneConfig.park is required when open_end_x is set")
         if self.gate is not None:
-            rows, speed, t_stop = self.gate
-            if len(rows) == 0 or not float(speed) > 0 or not float(t_stop) > 0:
-                raise ValueError(f"SceneConfig.gate = (rows, speed, t_stop) needs rows, speed "
-                                 f"> 0 and t_stop > 0; got {len(rows)} rows, speed = {speed!r}, "
-                                 f"t_stop = {t_stop!r}")
+            if len(self.gate) != 2:
+                raise ValueError(f"SceneConfig.gate = (rows, lift) (the speed is "
+                                 f"Params.gate_speed); got a tuple of {len(self.gate)}")
+            rows, lift = self.gate
+            if len(rows) == 0 or not float(lift) > 0:
+                raise ValueError(f"SceneConfig.gate = (rows, lift) needs rows and lift > 0 (m); "
+                                 f"got {len(rows)} rows, lift = {lift!r}")
         if int(self.cg_maxiter) < 1:
             raise ValueError(f"SceneConfig.cg_maxiter must be >= 1, got {self.cg_maxiter!r}")
 
@@ -245,7 +249,7 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
     gate = None
     if config.gate is not None:
         gate = np.asarray(config.gate[0], np.int32)
-        gate_speed, gate_stop = float(config.gate[1]), float(config.gate[2])
+        gate_lift = float(config.gate[1])
 
     def full(a_rows, n):
         """Pad fluid-row results with zeros for the solid rows (which never move)."""
@@ -289,6 +293,8 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             u_star = jnp.where(fluid[:, None], u + acc * dt, 0.0)  # (14)
             x_star = jnp.where(fluid[:, None], x + u_star * dt, x)  # (15)
             if gate is not None:  # the gate over this step: its mean velocity, its new place
+                gate_speed = params.gate_speed
+                gate_stop = gate_lift / gate_speed
                 lift = gate_speed * jnp.clip(gate_stop - state.time, 0.0, dt)
                 v_gate = jnp.stack([jnp.zeros_like(lift), lift / dt])
                 u_star = u_star.at[gate].set(v_gate)
@@ -639,7 +645,7 @@ def initial_state(geometry, params: Params, config: SceneConfig, velocity=None,
             f"reference_density = {reference_density!r}; allowed: lattice, initial")
     vel = jnp.zeros((n, 2), dtype) if velocity is None else jnp.asarray(velocity, dtype)
     speed = float(params.u_ref) if config.gate is None else max(float(params.u_ref),
-                                                                float(config.gate[1]))
+                                                                float(params.gate_speed))
     dt0 = float(params.cfl) * config.dr / speed  # (10); a gate's speed counts
     return ParticleState(
         position=pos, velocity=vel, pressure=jnp.zeros((n,), dtype),

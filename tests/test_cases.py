@@ -356,7 +356,8 @@ def test_defaults_file_matches_the_code_defaults():
         assert sig[key].default == value, (
             f"[physics] {key} = {value!r}, Params.create's default {sig[key].default!r}")
     # every calibratable parameter has its default there, but u_ref (from the deepest block)
-    missing = set(sig) - set(d["physics"]) - {"cls", "u_ref", "dtype"}
+    # and gate_speed (from geometry.gate.speed)
+    missing = set(sig) - set(d["physics"]) - {"cls", "u_ref", "gate_speed", "dtype"}
     assert not missing, f"[physics] lacks {sorted(missing)}"
     fields = {f.name: f for f in dataclasses.fields(SceneConfig)}
     for key, value in d["solver"].items():
