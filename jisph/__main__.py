@@ -356,7 +356,8 @@ def main(argv=None):
     sw.add_argument("--dtype")
     sw.add_argument("--set", action="append", metavar="KEY=VALUE")
     sw.add_argument("--force", action="store_true")
-    ca = sub.add_parser("calibrate", help="fit Params (beta, mu) by gradient to the case's "
+    ca = sub.add_parser("calibrate", help="fit Params fields (beta, mu, gate_speed, ...) by "
+                        "gradient to the case's "
                         "measured levels; several cases (same solver settings and dr) are "
                         "calibrated jointly, one batched rollout")
     ca.add_argument("case", nargs="+")
