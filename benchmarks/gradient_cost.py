@@ -18,8 +18,11 @@ and their time is extrapolated linearly in the number of steps from the largest 
 same policy; the JSON says which numbers are measured and which are extrapolated.
 
     python -m benchmarks.gradient_cost [--particles 5000] [--steps 1000 4000] [--run-big step]
+    python -m benchmarks.gradient_cost --case spheric_test5 --dr 0.0095 --dt 4.8e-4 ...
 
-Writes benchmarks/results/gradient_cost.json and gradient_cost.png.
+Writes benchmarks/results/gradient_cost.json and gradient_cost.png (with --case:
+gradient_cost_CASE.json, .png; the case's own scene at that dr, 40 stations across its channel,
+the fixed step given, as `benchmarks/calibrate_spheric.py` runs it).
 """
 
 from __future__ import annotations
@@ -52,16 +55,23 @@ def worker(cfg):
     import jisph
     from jisph import _calibrate as C
 
-    n_fluid = 0.75 * cfg["particles"]
-    dr = math.sqrt(2.0 / n_fluid)
-    scene = jisph.column_collapse(a=1.0, dr=dr, tank_length=6.0)
+    if cfg.get("case"):  # a case at the calibration's size, its fixed step given
+        dr, dt = float(cfg["dr"]), float(cfg["dt"])
+        case = jisph.load_case(cfg["case"], **{"resolution.dr": dr})
+        scene = case.build()
+        g = case["geometry"]
+        x = np.linspace(g["x_start"] + dr, g["x_end"] - dr, N_STATIONS)
+    else:
+        n_fluid = 0.75 * cfg["particles"]
+        dr = math.sqrt(2.0 / n_fluid)
+        scene = jisph.column_collapse(a=1.0, dr=dr, tank_length=6.0)
+        # a quarter of cfl·dr/u_ref: 4000 steps are 0.52 s, the front stays clear of the end
+        # wall (with half of it, 1.04 s, the front reached the wall and one gradient run of
+        # 4000 steps stopped with STEP_TOO_LARGE)
+        dt = float(scene.params.cfl) * dr / (4.0 * float(scene.params.u_ref))
+        x = np.linspace(0.05, 5.95, N_STATIONS)
     p = scene.params
-    # a quarter of cfl·dr/u_ref: 4000 steps are 0.52 s, the front stays clear of the end wall
-    # (with half of it, 1.04 s, the front reached the wall and one gradient run of 4000 steps
-    # stopped with STEP_TOO_LARGE)
-    dt = float(p.cfl) * dr / (4.0 * float(p.u_ref))
     steps = int(cfg["steps"])
-    x = np.linspace(0.05, 5.95, N_STATIONS)
     policy = cfg["policy"]
     inner = policy != "sqrt-outer"
     ro = C.Rollout(scene, np.full(N_STATIONS, steps * dt), x,
@@ -123,7 +133,7 @@ def _run_sub(cfg, timeout):
     return out
 
 
-def plan(steps, run_big, particles, small_none):
+def plan(steps, run_big, particles, small_none, case=None):
     cfgs = []
     big = max(steps)
     for n in steps:
@@ -142,6 +152,7 @@ def plan(steps, run_big, particles, small_none):
         cfgs.append(dict(mode="gradient", policy="sqrt", steps=n, run=True))
     for c in cfgs:
         c["particles"] = particles
+        c.update(case or {})
     return cfgs
 
 
@@ -181,7 +192,7 @@ def summarise(results):
     return rows
 
 
-def plot(rows, path):
+def plot(rows, path, what="~5k particles"):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -217,7 +228,7 @@ def plot(rows, path):
     a2.set_ylabel("memory (MB): XLA peak (squares), process peak RSS (triangles)")
     a2.legend(fontsize=7)
     a2.grid(True, which="both", alpha=0.3)
-    fig.suptitle("Differentiable rollout, ~5k particles, float64, 2-core CPU", fontsize=10)
+    fig.suptitle(f"Differentiable rollout, {what}, float64, 2-core CPU", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -234,13 +245,20 @@ def main(argv=None):
                     help="policies whose gradient is also run at the largest step count (slow)")
     ap.add_argument("--timeout", type=int, default=5400)
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--case", help="a case of cases/ instead of the 5k dam break (with --dr, "
+                    "--dt: its calibration's spacing and fixed step)")
+    ap.add_argument("--dr", type=float)
+    ap.add_argument("--dt", type=float)
     a = ap.parse_args(argv)
+    if a.case and not (a.dr and a.dt):
+        ap.error("--case needs --dr and --dt")
     if a.worker:
         print(json.dumps(worker(json.loads(a.worker))), flush=True)
         return
     results = []
     t_start = time.perf_counter()
-    for cfg in plan(a.steps, a.run_big, a.particles, a.small_none):
+    case = dict(case=a.case, dr=a.dr, dt=a.dt) if a.case else None
+    for cfg in plan(a.steps, a.run_big, a.particles, a.small_none, case):
         r = _run_sub(cfg, a.timeout)
         results.append(r)
         shown = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()
@@ -255,9 +273,13 @@ def main(argv=None):
             "total_s": time.perf_counter() - t_start,
             "note": "shared 2-core CPU machine: absolute times are noisy (see the load "
                     "average); memory figures are exact (XLA buffer assignment)"}
-    (out / "gradient_cost.json").write_text(json.dumps({"meta": meta, "rows": rows,
-                                                        "raw": results}, indent=2))
-    plot(rows, out / "gradient_cost.png")
+    stem = "gradient_cost" + (f"_{a.case}" if a.case else "")
+    if case:
+        meta["scene"] = case
+    (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "rows": rows,
+                                                  "raw": results}, indent=2))
+    plot(rows, out / f"{stem}.png", "~5k particles" if not a.case
+         else f"{a.case} at dr = {a.dr:g} m, fixed dt = {a.dt:g} s")
 
 
 if __name__ == "__main__":
