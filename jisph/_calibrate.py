@@ -69,7 +69,8 @@ from ._scenes import bed_elevation, bed_polyline
 from ._data import read_csv
 from ._validate import data_points, relative_error
 
-DEFAULT_BOUNDS = {"beta": (0.5, 0.99), "mu": (0.0, math.inf), "gate_speed": (0.0, math.inf)}
+DEFAULT_BOUNDS = {"beta": (0.5, 0.99), "mu": (0.0, math.inf), "gate_speed": (0.0, math.inf),
+                  "friction_coefficient": (0.0, math.inf)}
 
 
 # -- 3. calibration ----------------------------------------------------------------------------

@@ -335,6 +335,8 @@ def channel_scene(case) -> Scene:
     else:
         geom = geo.build([bed], fluid, dr)
     solver = dict(case["solver"])
+    if float(case["physics"].get("friction_coefficient", 0.0)) > 0:
+        solver["wall_friction"] = True  # a coefficient is only worth giving with its stage
     stages = dict(case["scheme"])
     try:
         solver["scheme"] = get_scheme(stages.pop("name"), **stages)

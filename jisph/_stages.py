@@ -8,6 +8,7 @@ trace time; `_step.make_step` composes them in the order of its docstring.
     ppe_source        right-hand side of the PPE: (19), divergence-free, mixed, relaxed (D2)
     dummy_offset      hydrostatic dummy pressures, P_d − P_w = ρ0 (g − a_w)·(x_d − x_w)  (D3)
     shift             Fickian shifting with the Taylor correction of the velocity       (D4)
+    wall_shear        quadratic wall friction τ = ρ C_f |u_t| u_t                         (D11)
     next_time_step    eq. (10) as printed, or the adaptive rule                        (D6)
 """
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from . import _kernels as K
 from . import _operators as ops
 from ._state import Kind, Params
 
@@ -140,6 +142,39 @@ def shift(p, m, rho, velocity, band, params: Params, h, dr, dt):
     dr_shift = dr_shift * jnp.minimum(1.0, cap / size)
     du = jnp.einsum("rab,rb->ra", velocity_gradient(p, m, velocity, rho), dr_shift)
     return dr_shift, du
+
+
+def wall_shear(p, kind, normal, velocity, active, cf, dr, s_min):
+    """Quadratic wall friction (decisions.md D11): each wall particle j stands for dr of wall,
+    on which the fluid sliding past it exerts τ_j = ρ C_f |u_t| u_t (C_f =
+    Params.friction_coefficient, u_t the velocity relative to the wall along it). That force is
+    shared among the fluid particles in j's support by their kernel weight, so the fluid loses
+    exactly Σ_j τ_j dr of momentum per unit span: particle i gets the acceleration
+    a_i = −C_f Σ_j |u_t,ij| u_t,ij dr W_ij / S_j, S_j = Σ_k V_k W_kj over the fluid rows (V =
+    dr²). S_j is held at least half of what a wall under water has (fluid on the lattice from
+    dr off the wall line): where only spray touches a wall, the spray gets its share of a
+    wetted wall's shear, not the whole wall's, and the shear grows from zero as a particle
+    enters the support. Rows are the table's (fluid) rows; returns ``a[R, 2]``."""
+    n = kind.shape[0]
+    fluid_i = p.own(active & (kind == Kind.FLUID)).astype(p.w.dtype)
+    wall = (ops.gather(kind, p.idx) == Kind.WALL).astype(p.w.dtype) * p.mask
+    w = p.w * wall * fluid_i[:, None]
+    s_j = jax.ops.segment_sum((dr * dr * w).ravel(), p.idx.ravel(), num_segments=n + 1)
+    share = w * dr / jnp.maximum(ops.gather(s_j, p.idx), s_min)
+    nrm = ops.gather(normal, p.idx)
+    rel = p.own(velocity)[:, None, :] - ops.gather(velocity, p.idx)
+    u_t = rel - jnp.sum(rel * nrm, axis=-1, keepdims=True) * nrm
+    speed = jnp.sqrt(jnp.sum(u_t * u_t, axis=-1, keepdims=True) + 1e-30)
+    return -cf * jnp.sum(share[..., None] * speed * u_t, axis=1)
+
+
+def wetted_wall_sum(h, dr):
+    """Σ_k V_k W(x_k − x_j) of a flat wall particle j under water: the fluid on the lattice
+    rows dr, 2 dr, … off its wall line (the least a wetted wall of `wall_shear` has)."""
+    i = jnp.arange(-4, 5, dtype=jnp.result_type(h))
+    k = jnp.arange(1, 5, dtype=jnp.result_type(h))
+    r = dr * jnp.sqrt(i[:, None] ** 2 + k[None, :] ** 2)
+    return dr * dr * jnp.sum(K.w(r, h))
 
 
 def next_time_step(rule: str, params: Params, dr, h, v_max, a_max, viscosity: bool,

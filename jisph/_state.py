@@ -116,6 +116,10 @@ class Params:
         this speed from t = 0 until it has risen its static `lift`, at t = lift / gate_speed.
         A case takes it from `geometry.gate.speed` (like u_ref from the depth, it is not a
         [physics] key); without a gate it does nothing (decisions.md D10).
+      friction_coefficient: C_f of the quadratic wall friction τ = ρ C_f |u_t| u_t on every
+        wall (bed, walls, obstacles, gate; `_stages.wall_shear`, decisions.md D11), traced
+        only where `SceneConfig.wall_friction` is on (a case turns it on with C_f > 0).
+        Default 0: the walls exert no shear beyond the viscous term.
     """
 
     beta: Array
@@ -131,6 +135,7 @@ class Params:
     shift_coefficient: Array
     density_relaxation: Array
     gate_speed: Array
+    friction_coefficient: Array
 
     @classmethod
     def create(
@@ -149,6 +154,7 @@ class Params:
         shift_coefficient=2.0,
         density_relaxation=1.0,
         gate_speed=1.0,
+        friction_coefficient=0.0,
         dtype=jnp.float64,
     ) -> "Params":
         """Build `Params` from floats with the paper's defaults (section 3 and 5)."""
@@ -157,7 +163,7 @@ class Params:
             eta_over_h=eta_over_h, surface_width=surface_width,
             source_relaxation=source_relaxation, u_ref=u_ref,
             shift_coefficient=shift_coefficient, density_relaxation=density_relaxation,
-            gate_speed=gate_speed,
+            gate_speed=gate_speed, friction_coefficient=friction_coefficient,
         )
         for name, v in values.items():
             try:
@@ -177,6 +183,9 @@ class Params:
             raise ValueError(f"Params.shift_coefficient must be >= 0, got {shift_coefficient!r}")
         _check_positive("density_relaxation", density_relaxation)
         _check_positive("gate_speed", gate_speed)
+        if float(friction_coefficient) < 0:
+            raise ValueError(f"Params.friction_coefficient must be >= 0, got "
+                             f"{friction_coefficient!r}")
         if float(mu) < 0:
             raise ValueError(f"Params.mu must be >= 0, got {mu!r}")
         if float(g) < 0:

@@ -3,6 +3,7 @@
     0. neighbours   update the jax-md list (rebuild only past half the skin)
     1. density      ρ⁰_i = Σ m W(r_i − r_j)                       (12)   [only with viscosity]
     2. predict      u* = u + (g + (μ/ρ)∇²u) Δt,  r* = r + u* Δt     (13)-(15)
+                    [+ the wall friction ρ C_f |u_t| u_t, where traced  (D11)]
     3. density*     prune pairs to 2h at r*; ρ*_i = Σ m W(r*_i − r*_j) (16)
     4. surface      free-surface weight from ρ* < β (ρ0)_i, the surface band   (11)
     5. ppe          assemble (8) (+ the exterior of cut supports) with the scheme's
@@ -72,6 +73,8 @@ class SceneConfig:
       scheme: the `Scheme` (default: "flood"; `_schemes.SCHEMES`).
       dtype: "float64" or "float32".
       viscosity: trace the viscous term (9); False skips stage 1 and the viscous part of 2.
+      wall_friction: trace the quadratic wall friction of Params.friction_coefficient in the
+        predictor (`_stages.wall_shear`, decisions.md D11); False (default) skips it.
       open_end_x: x beyond which fluid leaves the domain (free outfall), or None (closed).
       park: ``(x0, y0, spacing, columns)`` of the parking lattice where fluid that left is put
         (slot i at (x0 + (i mod columns)·spacing, y0 − (i div columns)·spacing)), one slot per
@@ -112,6 +115,7 @@ class SceneConfig:
     scheme: Scheme = dataclasses.field(default_factory=get_scheme)
     dtype: str = "float64"
     viscosity: bool = True
+    wall_friction: bool = False
     open_end_x: Optional[float] = None
     park: Optional[tuple] = None
     lost_particles: Optional[str] = None
@@ -284,8 +288,13 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
 
         with jax.named_scope("predict"):
             acc = jnp.broadcast_to(gvec, u.shape)
-            if config.viscosity:
+            if config.viscosity or config.wall_friction:
                 p0 = ops.pairs(nbrs.idx[:nf], x, h)  # fluid rows only
+            if config.wall_friction:
+                acc = acc + full(stages.wall_shear(
+                    p0, state.kind, state.normal, u, state.active, params.friction_coefficient,
+                    dr, 0.5 * stages.wetted_wall_sum(h, dr)), n)
+            if config.viscosity:
                 rho_n = full(ops.summation_density(p0, m, h), n)  # (12)
                 rho_n = jnp.where(solid, state.rho_ref, rho_n)
                 acc = acc + full(ops.viscous_acceleration(p0, m, u, rho_n, params.mu, eta),

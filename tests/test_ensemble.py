@@ -189,5 +189,6 @@ def test_bad_batches_name_the_problem():
     with pytest.raises(ValueError, match="a Params batch has leaves of one shape"):
         Ensemble(sc, jisph.Params(**{**{f: sc.params.beta[None].repeat(2) for f in (
             "beta", "mu", "rho0", "g", "cfl", "h_over_dr", "eta_over_h", "surface_width",
-            "source_relaxation", "u_ref", "density_relaxation", "gate_speed")},
+            "source_relaxation", "u_ref", "density_relaxation", "gate_speed",
+            "friction_coefficient")},
             "shift_coefficient": sc.params.beta[None]}))

@@ -65,3 +65,36 @@ def test_scheme_parameters_match_central_differences_over_500_steps(twin):
         assert abs(grad[name]) > 0
         assert fd[0] == pytest.approx(fd[1], rel=2e-5), name  # the differences converged
         assert grad[name] == pytest.approx(fd[0], rel=1e-4), name
+
+
+def test_wall_friction_matches_central_differences_over_500_steps():
+    """The wall friction's C_f (`Params.friction_coefficient`, decisions.md D11) through the
+    same 512-step collapse with the stage traced: truth C_f = 0.004, start 0.006. Measured: the
+    differences at relative steps 1e-6 and 1e-7 agree with each other to 1.2e-6 and with reverse
+    mode to 5.7e-6 (at 1e-4 they are 6.9 % off: a switch straddled, as for τ and A)."""
+    scene = jisph.column_collapse(a=A, dr=DR, tank_length=4 * A, wall_friction=True)
+    stations = np.arange(0.5 * DR, 4 * A, 2 * DR)
+    t_obs = np.repeat(np.asarray(T_OBS), len(stations))
+    x_obs = np.tile(stations, len(T_OBS))
+    truth = scene.params.replace(friction_coefficient=jnp.asarray(0.004))
+    measure = C.Rollout(scene, t_obs, x_obs, params=truth, dt_max=DT)
+    assert measure.n_steps >= 500
+    level_obs, _ = measure.run(truth)
+    v0 = 0.006
+    start = truth.replace(friction_coefficient=jnp.asarray(v0))
+    obj = C.Objective(scene, (t_obs, x_obs, level_obs), start,
+                      parameters=("friction_coefficient",), checkpoint="sqrt",
+                      rollout_kwargs={"dt_max": DT})
+    value, grad, _, info = obj.evaluate()
+    assert int(info.code) == 0
+
+    def loss(v):
+        lv, info = measure.run(start.replace(friction_coefficient=jnp.asarray(v)))
+        assert int(info.code) == 0
+        return float(np.mean((lv - level_obs) ** 2))
+
+    assert value == pytest.approx(loss(v0), rel=1e-10) and value > 0
+    fd = [(loss(v0 * (1 + h)) - loss(v0 * (1 - h))) / (2 * h * v0) for h in (1e-6, 1e-7)]
+    print({"reverse": grad["friction_coefficient"], "differences": fd})
+    assert fd[0] == pytest.approx(fd[1], rel=2e-5)
+    assert grad["friction_coefficient"] == pytest.approx(fd[0], rel=1e-4)

@@ -2,7 +2,7 @@
 relaxation is independent of Δt and compression-only at the surface, the hydrostatic dummies
 carry ∂P/∂y = −ρg through the wall layers, the exterior term vanishes in the bulk, shifting is
 tangential at a flat surface and carries the velocity with it, the time-step rule takes the
-smallest bound."""
+smallest bound, the wall friction is its law per length of wetted wall (D11)."""
 
 import math
 
@@ -176,3 +176,60 @@ def test_adaptive_time_step_takes_the_smallest_bound():
     p = jisph.Params.create(cfl=0.2, u_ref=0.01, mu=10.0)
     dt = float(stages.next_time_step("adaptive", p, dr, h, 0.01, 0.0, True))
     assert dt == pytest.approx(0.125 * h * h * 1000.0 / 10.0)  # viscous
+
+
+def _sliding_layer(u_wall=0.0, normal_speed=0.0):
+    """Six lattice rows of fluid (40 columns) on a flat wall line that runs 6 dr past either
+    end, fluid at (u0, normal_speed), the wall at (u_wall, 0)."""
+    dr, h, u0 = 0.01, 0.012, 1.5
+    fx, fy = np.meshgrid(np.arange(40) * dr, (np.arange(6) + 1) * dr, indexing="ij")
+    fluid = np.stack([fx.ravel(), fy.ravel()], 1)
+    wx = np.arange(-6, 46) * dr
+    xy = np.concatenate([fluid, np.stack([wx, np.zeros_like(wx)], 1)])
+    n, nf = len(xy), len(fluid)
+    kind = jnp.asarray([Kind.FLUID] * nf + [Kind.WALL] * (n - nf))
+    vel = np.zeros((n, 2))
+    vel[:nf] = (u0, normal_speed)
+    vel[nf:, 0] = u_wall
+    rows = _pairs(xy, dr, h).head(nf)
+    return rows, kind, jnp.asarray(np.tile([0.0, 1.0], (n, 1))), jnp.asarray(vel), dr, h, fluid
+
+
+def test_wall_shear_is_the_friction_law_per_length_of_wetted_wall():
+    """Quadratic wall friction (decisions.md D11): under a sliding layer each length of wall
+    takes ρ C_f |u|u from the fluid, exactly where the wall is wetted (its support's fluid share
+    is above the floor of spray), along the wall only, from the two rows within the support."""
+    cf = 0.004
+    p, kind, normal, vel, dr, h, fluid = _sliding_layer()
+    floor = 0.5 * stages.wetted_wall_sum(h, dr)
+    a = np.asarray(stages.wall_shear(p, kind, normal, vel, jnp.ones(kind.shape[0], bool), cf,
+                                     dr, floor))
+    col = np.round(fluid[:, 0] / dr).astype(int)
+    inner = (col >= 8) & (col < 32)  # columns whose wall particles all lie under the layer
+    per_length = a[inner, 0].sum() * dr * dr / (24 * dr)  # force / (ρ · length)
+    assert per_length == pytest.approx(-cf * 1.5**2, rel=1e-12)
+    assert np.all(a[:, 1] == 0.0)  # along the wall only
+    sheared = np.unique(np.round(fluid[np.abs(a[:, 0]) > 0, 1] / dr))
+    assert sheared.tolist() == [1.0, 2.0]  # the rows within 2h = 2.4 dr
+    # the whole layer: the wall particles just past its ends touch its corners and add their
+    # share (2.1 % of the 40 columns' shear here)
+    total = a[:, 0].sum() * dr * dr
+    assert total == pytest.approx(-cf * 1.5**2 * 40 * dr, rel=0.05)
+
+
+def test_wall_shear_acts_on_the_velocity_relative_to_the_wall_along_it():
+    cf = 0.004
+    for u_wall, v_n, want in ((1.5, 0.0, 0.0), (0.0, 0.7, None), (3.0, 0.0, "ahead")):
+        p, kind, normal, vel, dr, h, fluid = _sliding_layer(u_wall, v_n)
+        a = np.asarray(stages.wall_shear(p, kind, normal, vel, jnp.ones(kind.shape[0], bool),
+                                         cf, dr, 0.5 * stages.wetted_wall_sum(h, dr)))
+        if want == 0.0:  # moving with the wall: no shear
+            assert np.abs(a).max() < 1e-12
+        elif want is None:  # a normal velocity adds nothing: the same as without it
+            p0, kind0, n0, vel0, *_ = _sliding_layer()
+            a0 = np.asarray(stages.wall_shear(p0, kind0, n0, vel0,
+                                              jnp.ones(kind.shape[0], bool), cf, dr,
+                                              0.5 * stages.wetted_wall_sum(h, dr)))
+            assert np.allclose(a, a0, rtol=1e-12, atol=0)
+        else:  # a wall faster than the fluid drags it along
+            assert np.all(a[:, 0] >= 0) and a[:, 0].max() > 0
