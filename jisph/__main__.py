@@ -1,6 +1,8 @@
 """Command line: ``jisph list``, ``jisph run CASE --out DIR``, ``jisph run --resume DIR``,
 ``jisph validate CASE --out DIR``,
-``jisph sweep CASE --vary beta=0.90:0.98:9 --out DIR``.
+``jisph sweep CASE --vary beta=0.90:0.98:9 --out DIR``,
+``jisph calibrate CASE [CASE ...] --out DIR --fit beta,mu [--holdout t>0.3]``,
+``jisph plot DIR``.
 
 Exit codes: 0 success; 2 bad input (one-line reason, nothing written); 3 the simulation stopped
 (its message; the outputs up to the last good state are written).
@@ -249,16 +251,22 @@ def _calibrate(args):
               {"t_s": "s", "x_m": "m", "measured_m": "m", "before_m": "m", "after_m": "m"})
     vals = ", ".join(f"{k} {start[k]:.6g} -> {v:.6g}" for k, v in res.values.items())
     print(f"{label}: {vals}; RMS misfit {1e3 * res.misfit_before:.2f} -> "
-          f"{1e3 * res.misfit_after:.2f} mm over the {np.count_nonzero(~held)} fitted points "
+          f"{1e3 * res.misfit_after:.2f} mm over the {np.count_nonzero(~held)} fitted "
+          f"{_points(np.count_nonzero(~held))} "
           f"({res.evaluations} rollouts of {res.n_steps} steps, {res.wall_time:.0f} s) -> {out}")
     for key, what in (("fit", "fitted"), ("held_out", "held out")):
         e = split[key]
         if e is not None:
-            print(f"  {what:8s} {e['points']:4d} points: RMS {1e3 * e['rms_before_m']:.2f} -> "
+            print(f"  {what:8s} {e['points']:4d} {_points(e['points'])}: RMS "
+                  f"{1e3 * e['rms_before_m']:.2f} -> "
                   f"{1e3 * e['rms_after_m']:.2f} mm, eq. (22) mean "
                   f"{100 * e['eq22_mean_before']:.1f} -> {100 * e['eq22_mean_after']:.1f} %")
     print("\n".join(_identifiability_lines(ident)))
     return 0
+
+
+def _points(n) -> str:
+    return "point" if int(n) == 1 else "points"
 
 
 def _plain(v):
@@ -290,7 +298,8 @@ def _identifiability_lines(ident) -> list:
         corr = "; ".join(f"{names[i]},{names[j]} {r['correlation'][i][j]:+.3f}"
                          for i in range(len(names)) for j in range(i + 1, len(names)))
         unit = "d ln(value)" if rel else "theta (optimiser)"
-        head = (f"identifiability at {what} ({r['points']} fitted points, residual σ = "
+        head = (f"identifiability at {what} ({r['points']} fitted {_points(r['points'])}, "
+                f"residual σ = "
                 f"{1e3 * r['sigma']:.2f} mm, condition number of JᵀJ in {unit} "
                 f"{r['condition_number']:.3g}" + (", RANK DEFICIENT" if r["rank_deficient"]
                                                  else "") + ")")

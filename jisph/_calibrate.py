@@ -389,9 +389,11 @@ class Objective:
         """Levenberg-Marquardt on the residuals with forward-mode Jacobians.
 
         Each evaluation is one forward run with P tangents. A trial step
-        δ = −(JᵀJ + λ diag JᵀJ)⁻¹ Jᵀr (|δ| capped at `max_step` in θ) is accepted if it
-        lowers the loss (λ /= 3), else rejected (λ *= 4). Stops after `steps` evaluations,
-        when an accepted step is below `xtol` in every θ, or when λ exceeds 1e8.
+        δ = −(JᵀJ + λ diag JᵀJ)⁻¹ Jᵀr (|δ| capped at a trust radius in θ, at most
+        `max_step`) is accepted if it lowers the loss (λ /= 3, the radius doubles up to
+        `max_step`), else rejected (λ *= 4, the radius halves to below the step just tried:
+        a capped step is never tried twice). Stops after `steps` evaluations, when an
+        accepted step is below `xtol` in every θ, or when λ exceeds 1e8.
         """
         parameters = self.parameters
         theta = self.theta(dict(start or {}))
@@ -404,6 +406,7 @@ class Objective:
         loss, r, jac, lv, _ = self.residual_jacobian(theta, "calibration start")
         record(theta, loss, r, jac, lv, 0, "start")
         evaluations = 1
+        radius = max_step
         while evaluations <= steps:
             jm = np.stack([jac[n] for n in parameters], axis=1)
             a = jm.T @ jm
@@ -412,8 +415,8 @@ class Objective:
             d[d <= 0] = 1.0
             delta = np.linalg.solve(a + lam * np.diag(d), -g)
             size = float(np.max(np.abs(delta)))
-            if size > max_step:
-                delta *= max_step / size
+            if size > radius:
+                delta *= radius / size
             trial = {n: theta[n] + delta[i] for i, n in enumerate(parameters)}
             loss_t, r_t, jac_t, lv_t, _ = self.residual_jacobian(
                 trial, f"calibration evaluation {evaluations}")
@@ -421,11 +424,13 @@ class Objective:
             if loss_t < loss:
                 theta, loss, r, jac = trial, loss_t, r_t, jac_t
                 lam = max(lam / 3.0, 1e-9)
+                radius = min(max_step, 2.0 * radius)
                 record(theta, loss, r, jac, lv_t, evaluations - 1, f"accepted, lambda {lam:.1e}")
                 if float(np.max(np.abs(delta))) < xtol:
                     break
             else:
                 lam *= 4.0
+                radius = 0.5 * min(radius, float(np.max(np.abs(delta))))
                 if progress and not callable(progress):
                     print(f"[calibrate] evaluation {evaluations - 1:3d} (rejected): loss = "
                           f"{loss_t:.6e} m²; lambda -> {lam:.1e}", flush=True)
