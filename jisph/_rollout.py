@@ -85,8 +85,8 @@ from ._step import make_step, surface_weight
 CHECKPOINTS = ("none", "step", "sqrt")
 # the loosest CG tolerance of a float64 rollout unless its `cg_rtol` says otherwise: gradients
 # are checked against central differences, whose small steps resolve the solve's tolerance
-# (decisions.md D9: at the forward runs' 1e-5 the 512-step check of
-# tests/test_scheme_gradients.py fails, at 1e-6 it agrees to 1.3e-5)
+# (decisions.md D9: at 1e-5 the 512-step check of tests/test_scheme_gradients.py fails, at 1e-6
+# it agrees to 1.3e-5); a float64 scene's own default is the same 1e-6
 ROLLOUT_CG_RTOL = 1e-6
 _STOP = int(RECOVERABLE | FATAL)
 

@@ -83,10 +83,10 @@ class SceneConfig:
         counted in StepInfo.lost, warned about) or makes the run "stop" (LEFT_DOMAIN). None
         (default): "remove" where the scene has a parking lattice (open ends), else "stop".
       blow_up_speed: a fluid speed above this multiple of Params.u_ref stops the run (BLOW_UP).
-      cg_rtol: relative residual at which CG stops; 0 (default) chooses by dtype: 1e-5 in
-        float64 (decisions.md D9: the validation errors do not move from 1e-6, CG takes 15-17 %
-        fewer iterations), 1e-4 in float32 (its rounding floor is a true residual of about
-        1e-5). The differentiable rollouts solve to 1e-6 at most (`_rollout.ROLLOUT_CG_RTOL`).
+      cg_rtol: relative residual at which CG stops; 0 (default) chooses by dtype: 1e-6 in
+        float64 (decisions.md D9: at 1e-5 SPHERIC Test 5 blows up at 0.41 s), 1e-4 in float32
+        (its rounding floor is a true residual of about 1e-5). The differentiable rollouts
+        solve to 1e-6 at most (`_rollout.ROLLOUT_CG_RTOL`).
       cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
       max_step_displacement: largest displacement per step, in dr, that the neighbour list
         covers. With the adaptive time step a step past it is rejected and retried with half
@@ -161,7 +161,7 @@ class SceneConfig:
                                  "lattice (SceneConfig.park)")
         need("dtype", self.dtype, ("float64", "float32"))
         if float(self.cg_rtol) == 0.0:
-            object.__setattr__(self, "cg_rtol", 1e-5 if self.dtype == "float64" else 1e-4)
+            object.__setattr__(self, "cg_rtol", 1e-6 if self.dtype == "float64" else 1e-4)
         for name in ("dr", "cg_rtol", "max_step_displacement", "skin"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"SceneConfig.{name} must be > 0, got {getattr(self, name)!r}")
