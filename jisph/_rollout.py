@@ -83,11 +83,6 @@ from ._state import Kind, Params
 from ._step import make_step, surface_weight
 
 CHECKPOINTS = ("none", "step", "sqrt")
-# the loosest CG tolerance of a float64 rollout unless its `cg_rtol` says otherwise: gradients
-# are checked against central differences, whose small steps resolve the solve's tolerance
-# (decisions.md D9: at 1e-5 the 512-step check of tests/test_scheme_gradients.py fails, at 1e-6
-# it agrees to 1.3e-5); a float64 scene's own default is the same 1e-6
-ROLLOUT_CG_RTOL = 1e-6
 _STOP = int(RECOVERABLE | FATAL)
 
 
@@ -251,8 +246,7 @@ class Rollout:
       segment_length: steps per checkpointed segment for "sqrt" (default ceil(sqrt(N))).
       inner_checkpoint: for "sqrt", also checkpoint each step inside a segment (default).
       level_width, bed, x_range: of the `LevelGauge`.
-      cg_rtol: the CG tolerance (the adjoint solve uses the same); default: the scene's,
-        at most `ROLLOUT_CG_RTOL` (1e-6) in float64.
+      cg_rtol: override the scene's CG tolerance (the adjoint solve uses the same).
     """
 
     def __init__(self, scene, t_obs, x_obs, checkpoint: str = "none", dt_max=None,
@@ -287,8 +281,6 @@ class Rollout:
         """The scene config (with the rollout's own `cg_rtol`, if given) and checkpointing."""
         if checkpoint not in CHECKPOINTS:
             raise ValueError(f"checkpoint = {checkpoint!r}; allowed: {', '.join(CHECKPOINTS)}")
-        if cg_rtol is None and config.dtype == "float64":
-            cg_rtol = min(float(config.cg_rtol), ROLLOUT_CG_RTOL)
         if cg_rtol is not None:
             config = dataclasses.replace(config, cg_rtol=float(cg_rtol))
         self.config, self.spec, self.checkpoint = config, spec, checkpoint

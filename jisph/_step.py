@@ -85,8 +85,7 @@ class SceneConfig:
       blow_up_speed: a fluid speed above this multiple of Params.u_ref stops the run (BLOW_UP).
       cg_rtol: relative residual at which CG stops; 0 (default) chooses by dtype: 1e-6 in
         float64 (decisions.md D9: at 1e-5 SPHERIC Test 5 blows up at 0.41 s), 1e-4 in float32
-        (its rounding floor is a true residual of about 1e-5). The differentiable rollouts
-        solve to 1e-6 at most (`_rollout.ROLLOUT_CG_RTOL`).
+        (its rounding floor is a true residual of about 1e-5).
       cg_maxiter: iteration limit of CG (hitting it is reported as CG_NOT_CONVERGED).
       max_step_displacement: largest displacement per step, in dr, that the neighbour list
         covers. With the adaptive time step a step past it is rejected and retried with half
