@@ -39,8 +39,9 @@ MESSAGES = {
     "of the dtype) with a true residual above `cg_rtol`; raise `cg_maxiter` or loosen `cg_rtol`",
     Code.STEP_TOO_LARGE: "a particle moved more than `max_step_displacement` in one step, so the "
     "neighbour list may miss pairs; lower `cfl`",
-    Code.LEFT_DOMAIN: "a fluid particle left the domain box through a wall; the walls leak: "
-    "lower `cfl` or refine dr",
+    Code.LEFT_DOMAIN: "a fluid particle left the domain box (through a wall, or above the "
+    "box's headroom) and the scene stops on that (`lost_particles='stop'`); a leak through a "
+    "wall calls for a lower `cfl` or a finer dr",
     Code.BLOW_UP: "a fluid particle moves faster than `blow_up_speed` × u_ref: the run is "
     "unstable (the time step would collapse); lower `cfl`, refine dr or change the PPE options",
     Code.LOST_PARTICLES: "fluid particles left the domain box (through a wall or over its top) "

@@ -359,11 +359,11 @@ def channel_scene(case) -> Scene:
     except ValueError as e:
         raise CaseError(f"{case.path}: [solver]: {e}") from None
     params = case_params(case, depth, probe.jdtype)
-    if g["closed_end"]:
-        config = probe
-    else:
-        config = SceneConfig(dr=dr, open_end_x=g["x_end"],
-                             park=park_lattice(geom, params, probe), **solver)
+    # every channel has a parking lattice: fluid that leaves the box (out of an open end, or
+    # spray over the headroom of an open-topped tank) is removed, counted and warned about
+    # instead of stopping the run (decisions.md D12)
+    config = SceneConfig(dr=dr, open_end_x=None if g["closed_end"] else g["x_end"],
+                         park=park_lattice(geom, params, probe), **solver)
     headroom = depth
     if gate is not None:  # the box holds the gate where it stops
         headroom = max(depth, g["gate"]["height"] + g["gate"]["lift"]

@@ -410,10 +410,12 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
         hi = lo + jnp.asarray(spec.box, x_new.dtype)
         outside = fluid & jnp.any((x_new < lo) | (x_new >= hi), axis=1)
         lost_rule = config.lost_particles or ("remove" if config.park is not None else "stop")
-        lost = outside if lost_rule == "remove" else jnp.zeros_like(outside)
-        if config.open_end_x is not None:
+        lost = outside & active if lost_rule == "remove" else jnp.zeros_like(outside)
+        if config.park is not None:
             with jax.named_scope("outflow"):
-                left = (fluid & (x_new[:, 0] > config.open_end_x)) | lost
+                left = lost
+                if config.open_end_x is not None:
+                    left = left | (fluid & active & (x_new[:, 0] > config.open_end_x))
                 active = active & ~left
                 x0, y0, spacing, columns = config.park
                 i = jnp.arange(x.shape[0])

@@ -365,3 +365,47 @@ def test_defaults_file_matches_the_code_defaults():
         assert fields[key].default == value, (
             f"[solver] {key} = {value!r}, SceneConfig's default {fields[key].default!r}")
     assert d["scheme"] == {"name": DEFAULT_SCHEME}
+
+
+
+def _spray_above_the_box(lost_particles=None):
+    """Koshizuka's open-topped tank, coarse, with one fluid particle put just under the top of
+    the search box and moving up: it leaves the box in the first step."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    scene = load_case("koshizuka_1995", dr=0.0146).build()
+    if lost_particles is not None:
+        scene = dataclasses.replace(scene, config=dataclasses.replace(
+            scene.config, lost_particles=lost_particles))
+    st = scene.state
+    i = int(np.nonzero(np.asarray(st.kind) == Kind.FLUID)[0][-1])
+    top = scene.spec.origin[1] + scene.spec.box[1]
+    x = np.asarray(st.position).copy()
+    u = np.asarray(st.velocity).copy()
+    x[i], u[i] = (0.1, top - 1e-4), (0.0, 1.0)
+    st = dataclasses.replace(st, position=jnp.asarray(x), velocity=jnp.asarray(u))
+    return Simulation.from_scene(dataclasses.replace(scene, state=st), chunk_steps=4), i
+
+
+def test_spray_over_an_open_top_is_removed_counted_and_warned_about():
+    """A closed tank has a parking lattice too (decisions.md D12): fluid that flies above the
+    box's headroom is parked, counted in `lost` and warned about, and the run goes on; with
+    `lost_particles = "stop"` the same particle stops the run with LEFT_DOMAIN."""
+    from jisph._results import Code, SimulationError
+
+    sim, i = _spray_above_the_box()
+    t_end = 2 * float(sim.state.dt) * 0.999
+    with pytest.warns(jisph.LostWarning, match="1 fluid particles lost"):
+        st = sim.advance(t_end)
+    assert sim.lost == 1
+    kind, active = np.asarray(st.kind), np.asarray(st.active)
+    assert not active[i]
+    assert np.asarray(st.position)[i, 1] < 0.0  # on the parking lattice below the tank
+    assert int(active[kind == Kind.FLUID].sum()) == int(np.sum(kind == Kind.FLUID)) - 1
+
+    sim, i = _spray_above_the_box("stop")
+    with pytest.raises(SimulationError) as err:
+        sim.advance(t_end)
+    assert err.value.code & Code.LEFT_DOMAIN
