@@ -62,7 +62,8 @@ def scene_for(n_particles, dtype="float64", **config):
 
 
 def csr_matrices(system, dtype):
-    """scipy CSR forms of a `PPESystem`: the reduced A = S Eᵀ L E S + I − S² that CG solves,
+    """scipy CSR forms of a `PPESystem`: the reduced A = S Eᵀ (L + ext) E S + I − S² that CG
+    solves,
     and the unreduced Laplacian L of its pair tables (L_ii = Σ_j a_ij, L_ij = −a_ij)."""
     import scipy.sparse as sp
 
@@ -81,7 +82,10 @@ def csr_matrices(system, dtype):
     mirror = np.asarray(system.mirror)
     e = sp.csr_matrix((np.ones(n), (np.arange(n), mirror)), shape=(n, n))
     s = np.asarray(system.s, np.float64)
-    a = (sp.diags(s) @ e.T @ lap @ e @ sp.diags(s) + sp.diags(1.0 - s * s)).tocsr()
+    ext = lap
+    if system.ext is not None:  # the cut supports held at P = 0 (free_surface = "exterior")
+        ext = lap + sp.diags(np.asarray(system.ext, np.float64))
+    a = (sp.diags(s) @ e.T @ ext @ e @ sp.diags(s) + sp.diags(1.0 - s * s)).tocsr()
     for m in (a, lap):
         m.eliminate_zeros()
     return a.astype(dtype), lap.astype(dtype)
@@ -279,6 +283,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 80000])
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
+    ap.add_argument("--name", default="step_costs",
+                    help="results/NAME.json and NAME.png (a partial run keeps the full one)")
     args = ap.parse_args()
     OUT.mkdir(exist_ok=True)
     results = []
@@ -290,8 +296,9 @@ def main():
     meta = dict(machine=platform.platform(), processor=platform.processor(),
                 cpus=__import__("os").cpu_count(), jax=jax.__version__,
                 date=time.strftime("%Y-%m-%d %H:%M"))
-    (OUT / "step_costs.json").write_text(json.dumps(dict(meta=meta, results=results), indent=2))
-    plot(results, OUT / "step_costs.png")
+    (OUT / f"{args.name}.json").write_text(json.dumps(dict(meta=meta, results=results),
+                                                       indent=2))
+    plot(results, OUT / f"{args.name}.png")
 
 
 if __name__ == "__main__":

@@ -76,6 +76,11 @@ class PPESystem:
     solid_a: tuple = ()
     solid_start: tuple = ()  # first row of each solid block
     ext: Optional[jax.Array] = None  # [N] exterior weight of cut supports (P = 0 outside)
+    # `fold`: per-step columns and weights of each table (fluid rows first, then the solid
+    # blocks) with the copy map and the surface weights in them; None: not folded
+    fold_col: Optional[tuple] = None
+    fold_w: Optional[tuple] = None
+    fold_d: Optional[tuple] = None
 
     def expand(self, q):
         """E q: dummies take the value of their wall particle."""
@@ -92,13 +97,63 @@ class PPESystem:
             out.append((slice(r0, r0 + idx.shape[0]), idx, a))
         return out
 
+    def fold(self):
+        """The same operator with the copy map, the surface weights and the exterior term
+        folded into per-step weights (decisions.md D13), when the solid rows have tables of
+        their own (`SolidPairs`, the fluid rows first). On a fluid row i,
+        A x_i = d_i x_i − Σ_j w_ij x[c_ij] with c_ij = m(j) (a dummy's wall particle),
+        w_ij = s_i a_ij s_{c_ij}, d_i = s_i² (Σ_j a_ij + ext_i) + 1 − s_i²: fluid rows receive
+        no dummy's entry under Eᵀ. On a solid row r, (L E S x)_r = e_r x[m(r)] − Σ_j v_rj
+        x[c_rj] with e_r = (Σ_j a_rj + ext_r) s_{m(r)} and v_rj = a_rj s_{c_rj}, then Eᵀ adds
+        each dummy's row to its wall particle's (a scatter over the solid rows only). A mat-vec
+        is then gathers and sums over weights built once per step, with no copy E of the
+        iterate and no row sums of the weights."""
+        n, f = self.s.shape[0], self.idx.shape[0]
+        starts = tuple(self.solid_start)
+        if not self.solid_idx or starts[0] != f or sum(
+                i.shape[0] for i in self.solid_idx) != n - f:
+            return self
+        mp = jnp.concatenate([self.mirror, jnp.array([n], self.mirror.dtype)])
+        sp = jnp.concatenate([self.s, jnp.zeros((1,), self.s.dtype)])
+        ext = self.ext if self.ext is not None else jnp.zeros_like(self.s)
+        col = mp[self.idx]
+        si = self.s[:f]
+        w = si[:, None] * self.a * sp[col]
+        d = si**2 * (jnp.sum(self.a, axis=1) + ext[:f]) + 1.0 - si**2
+        cols, ws, es = [], [], []
+        for r0, idx, a in zip(starts, self.solid_idx, self.solid_a):
+            rows = slice(r0, r0 + idx.shape[0])
+            c = mp[idx]
+            cols.append(c)
+            ws.append(a * sp[c])
+            es.append((jnp.sum(a, axis=1) + ext[rows]) * self.s[self.mirror[rows]])
+        return dataclasses.replace(self, fold_col=(col, *cols), fold_w=(w, *ws),
+                                   fold_d=(d, *es))
+
     def matvec(self, x):
+        if self.fold_col is not None:
+            return self._folded_matvec(x)
         y = self.expand(self.s * x)
         ly = jnp.concatenate([row_laplacian(a, idx, y, y[rows])
                               for rows, idx, a in self.blocks()])
         if self.ext is not None:
             ly = ly + self.ext * y
         return self.s * self.reduce(ly) + (1.0 - self.s**2) * x
+
+    def _folded_matvec(self, x):
+        f = self.idx.shape[0]
+        xp = jnp.concatenate([x, jnp.zeros((1,), x.dtype)])
+
+        def off(c, w):
+            return jnp.sum(w * xp.at[c].get(mode="promise_in_bounds"), axis=1)
+
+        top = self.fold_d[0] * x[:f] - off(self.fold_col[0], self.fold_w[0])
+        low = [e * x[self.mirror[r0:r0 + c.shape[0]]] - off(c, w) for r0, c, w, e in zip(
+            self.solid_start, self.fold_col[1:], self.fold_w[1:], self.fold_d[1:])]
+        low = jax.ops.segment_sum(jnp.concatenate(low), self.mirror[f:] - f,
+                                  num_segments=x.shape[0] - f)
+        s = self.s[f:]
+        return jnp.concatenate([top, s * low + (1.0 - s**2) * x[f:]])
 
     def diagonal(self):
         """diag(A); the pairs inside one wall-dummy group cancel in Eᵀ L E."""
@@ -142,7 +197,8 @@ class PPESystem:
 
 
 jax.tree_util.register_dataclass(
-    PPESystem, data_fields=["idx", "a", "s", "mirror", "agg", "solid_idx", "solid_a", "ext"],
+    PPESystem, data_fields=["idx", "a", "s", "mirror", "agg", "solid_idx", "solid_a", "ext",
+                            "fold_col", "fold_w", "fold_d"],
     meta_fields=["n_agg", "solid_start"])
 
 

@@ -617,6 +617,7 @@ def assemble_ppe(config, tables, state, u_star, rho_star, rho_op, s, fluid, para
                 lc = lc + jax.ops.segment_sum(a_ss * (offset[solids.i] - offset[solids.j]),
                                               solids.i, num_segments=lc.shape[0])
             rhs = rhs + lc
+        system = system.fold()  # decisions.md D13
         return system, -s * system.reduce(rhs), state.pressure, jnp.ones_like(rho_op)
     (pr,) = tables
     gm = m * pr.f[..., None] * pr.rij

@@ -101,6 +101,25 @@ def test_static_solid_pairs_give_the_same_operator():
     assert np.all(kind[partner[partner < len(kind)]] == int(jisph.Kind.WALL))
 
 
+def test_folded_fluid_rows_give_the_same_mat_vec():
+    """The fluid rows folded into one gather-sum over per-step weights (`PPESystem.fold`,
+    decisions.md D13: the copy map, the surface weights and the exterior term inside the
+    weights) apply the same operator as the unfolded tables, to rounding, and so does the
+    transpose that the adjoint solve applies."""
+    sy = _capture("brookshaw", static_solids=True, preconditioner="two_level")[2]["system"]
+    assert sy.fold_col is not None and sy.ext is not None
+    plain = dataclasses.replace(sy, fold_col=None, fold_w=None, fold_d=None)
+    s = np.asarray(sy.s)
+    assert 0 < np.sum((s > 0) & (s < 1)) or np.sum(s == 0) > 0  # Dirichlet rows are present
+    x = jnp.asarray(np.random.default_rng(0).standard_normal(s.shape[0]))
+    ya, yb = np.asarray(sy.matvec(x)), np.asarray(plain.matvec(x))
+    assert np.abs(yb).max() > 0
+    np.testing.assert_allclose(ya, yb, rtol=0, atol=1e-13 * np.abs(yb).max())
+    ta = np.asarray(jax.linear_transpose(sy.matvec, x)(x)[0])
+    tb = np.asarray(jax.linear_transpose(plain.matvec, x)(x)[0])
+    np.testing.assert_allclose(ta, tb, rtol=0, atol=1e-13 * np.abs(tb).max())
+
+
 @pytest.mark.parametrize("static_solids", [False, True])
 def test_pair_tables_index_at_most_the_padding(static_solids):
     """The Brookshaw mat-vec gathers its columns without bounds handling (`row_laplacian`):
