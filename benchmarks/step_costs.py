@@ -63,8 +63,7 @@ def scene_for(n_particles, dtype="float64", **config):
 
 def csr_matrices(system, dtype):
     """scipy CSR forms of a `PPESystem`: the reduced A = S Eᵀ (L + ext) E S + I − S² that CG
-    solves,
-    and the unreduced Laplacian L of its pair tables (L_ii = Σ_j a_ij, L_ij = −a_ij)."""
+    solves, and the unreduced Laplacian L of its pair tables (L_ii = Σ_j a_ij, L_ij = −a_ij)."""
     import scipy.sparse as sp
 
     n = system.s.shape[0]

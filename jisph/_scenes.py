@@ -43,7 +43,8 @@ def list_cutoff(params: Params, config: SceneConfig) -> float:
 
 
 def park_lattice(geometry: geo.Geometry, params: Params, config: SceneConfig):
-    """A parking lattice below the scene with one slot per fluid particle (for open ends)."""
+    """A parking lattice below the scene with one slot per fluid particle: where fluid that
+    leaves through an open end or out of the box is put (decisions.md D12)."""
     r_cut = list_cutoff(params, config)
     spacing = 1.05 * (r_cut + config.skin * config.dr)
     lo, hi = geometry.position.min(axis=0), geometry.position.max(axis=0)

@@ -81,7 +81,8 @@ class SceneConfig:
         particle and farther apart than the list cutoff; required with `open_end_x`.
       lost_particles: a fluid particle that leaves the search box is "remove"d (parked,
         counted in StepInfo.lost, warned about) or makes the run "stop" (LEFT_DOMAIN). None
-        (default): "remove" where the scene has a parking lattice (open ends), else "stop".
+        (default): "remove" where the scene has a parking lattice (every channel case,
+        decisions.md D12), else "stop".
       blow_up_speed: a fluid speed above this multiple of Params.u_ref stops the run (BLOW_UP).
       cg_rtol: relative residual at which CG stops; 0 (default) chooses by dtype: 1e-6 in
         float64 (decisions.md D9: at 1e-5 SPHERIC Test 5 blows up at 0.41 s), 1e-4 in float32

@@ -367,7 +367,6 @@ def test_defaults_file_matches_the_code_defaults():
     assert d["scheme"] == {"name": DEFAULT_SCHEME}
 
 
-
 def _spray_above_the_box(lost_particles=None):
     """Koshizuka's open-topped tank, coarse, with one fluid particle put just under the top of
     the search box and moving up: it leaves the box in the first step."""

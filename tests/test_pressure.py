@@ -101,16 +101,19 @@ def test_static_solid_pairs_give_the_same_operator():
     assert np.all(kind[partner[partner < len(kind)]] == int(jisph.Kind.WALL))
 
 
-def test_folded_fluid_rows_give_the_same_mat_vec():
-    """The fluid rows folded into one gather-sum over per-step weights (`PPESystem.fold`,
-    decisions.md D13: the copy map, the surface weights and the exterior term inside the
-    weights) apply the same operator as the unfolded tables, to rounding, and so does the
-    transpose that the adjoint solve applies."""
-    sy = _capture("brookshaw", static_solids=True, preconditioner="two_level")[2]["system"]
+def test_folded_mat_vec_is_the_same_operator():
+    """The mat-vec folded into gathers over per-step weights (`PPESystem.fold`, decisions.md
+    D13: the copy map, the surface weights and the exterior term inside the weights, on the
+    fluid rows and the solid rows) applies the same operator as the unfolded tables, to
+    rounding, and so does the transpose that the adjoint solve applies."""
+    _, sim, seen = _capture("brookshaw", static_solids=True, preconditioner="two_level")
+    sy = seen["system"]
     assert sy.fold_col is not None and sy.ext is not None
     plain = dataclasses.replace(sy, fold_col=None, fold_w=None, fold_d=None)
-    s = np.asarray(sy.s)
-    assert 0 < np.sum((s > 0) & (s < 1)) or np.sum(s == 0) > 0  # Dirichlet rows are present
+    s, f = np.asarray(sy.s), sy.idx.shape[0]
+    kind = np.asarray(sim.state.kind)
+    # rows the weights change: a Dirichlet fluid row, and dry wall rows (measured 1 and 55)
+    assert np.any(s[:f] < 1) and np.any((s[f:] < 1) & (kind[f:] == int(jisph.Kind.WALL)))
     x = jnp.asarray(np.random.default_rng(0).standard_normal(s.shape[0]))
     ya, yb = np.asarray(sy.matvec(x)), np.asarray(plain.matvec(x))
     assert np.abs(yb).max() > 0
