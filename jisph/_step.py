@@ -46,11 +46,13 @@ from ._results import RECOVERABLE, Code
 from ._schemes import DEFAULT_SCHEME, SCHEMES, Scheme, get_scheme, stage_names
 from ._state import Kind, ParticleState, Params
 
-# "auto" uses the two-level preconditioner from this many particles (Brookshaw operator only).
-# Measured (ms per step, Jacobi against two-level, PySPH's dam-break geometry, first 0.05 s):
-# 2.0k 16.4 / 17.6, 4.4k 42.6 / 32.4, 9.3k 115 / 79; Martin & Moyce a/dr = 20 (2.0k), whole
-# run: 55 / 72 s. Below it the coarse factorisation and solves cost more than they save.
-AUTO_TWO_LEVEL_MIN = 3000
+# "auto" uses the two-level preconditioner from this many particles (Brookshaw operator only),
+# with at most `SceneConfig.coarse_size` = 64 aggregates. Measured in the cases' own flows
+# (decisions.md D14, benchmarks/investigations/coarse_size.py), ms per step against Jacobi:
+# 1.1-1.2x faster at 2.0k (Martin & Moyce a/dr = 20), 1.0-1.1x at 3.0k (the hump, h0/10),
+# 1.1-1.4x at 4.6k-9.7k; at 15k (the sill's thin layers) 0.8-1.0x. The former 3000 was
+# measured with 512 aggregates, whose coarse level cost more than it saved below that.
+AUTO_TWO_LEVEL_MIN = 2000
 PRECONDITIONERS = ("auto", "jacobi", "two_level")
 
 
@@ -105,7 +107,9 @@ class SceneConfig:
       preconditioner: of the PPE's CG. "jacobi", "two_level" (Brookshaw only: Jacobi plus an
         additive coarse correction over square aggregates, `_pressure.preconditioner`) or
         "auto" (two_level with the Brookshaw operator from `AUTO_TWO_LEVEL_MIN` particles).
-      coarse_size: the largest number of aggregates of "two_level".
+      coarse_size: the largest number of aggregates of "two_level" (default 64: per step 1.2-2x
+        faster than 512 in moving flows of 2k-10k particles, though CG takes 1.6-2.2x the
+        iterations; decisions.md D14).
       static_solid_pairs: find the pairs between two solid particles once (walls and dummies
         never move; `_neighbors.SolidPairs`). Needs particles ordered fluid first and the
         Brookshaw operator; otherwise ignored. Same operator, same trajectory to rounding.
@@ -128,7 +132,7 @@ class SceneConfig:
     bed_polyline: Optional[tuple] = None
     gate: Optional[tuple] = None
     preconditioner: str = "auto"
-    coarse_size: int = 512
+    coarse_size: int = 64
     static_solid_pairs: bool = True
 
     def __getattr__(self, name):

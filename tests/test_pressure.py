@@ -244,7 +244,9 @@ def test_two_level_iterations_do_not_grow_with_resolution(two_level):
     a fixed number of particles wide, κ stays bounded. Measured at dr = 5, 2.5, 1.25 mm:
     Jacobi 60, 116, 236; two-level 39, 41, 49."""
     coarse = _iterations(*two_level, check=False)
-    _, _, seen = _capture("brookshaw", dr=0.0025, preconditioner="two_level")
+    # aggregates of the same width in dr at both spacings (the property under test): at
+    # dr = 2.5 mm the default cap of 64 aggregates would widen them (decisions.md D14)
+    _, _, seen = _capture("brookshaw", dr=0.0025, preconditioner="two_level", coarse_size=512)
     fine = _iterations(seen["system"], seen["b"], check=False)
     assert fine["jacobi"] / coarse["jacobi"] > 1.7, (coarse, fine)  # theory: 2
     assert fine["two_level"] / coarse["two_level"] < 1.2, (coarse, fine)  # theory: 1
@@ -273,7 +275,8 @@ def test_two_level_needs_brookshaw_and_auto_picks_by_size():
         jisph.scene_config(0.01, preconditioner="two_level", **projection)
     auto, proj = jisph.SceneConfig(dr=0.01), jisph.scene_config(0.01, **projection)
     assert auto.preconditioner == "auto"
-    assert uses_two_level(auto, AUTO_TWO_LEVEL_MIN) and not uses_two_level(auto, 2000)
+    assert uses_two_level(auto, AUTO_TWO_LEVEL_MIN)
+    assert not uses_two_level(auto, AUTO_TWO_LEVEL_MIN - 1)
     assert not uses_two_level(proj, 10 ** 6)
     assert not uses_two_level(jisph.SceneConfig(dr=0.01, preconditioner="jacobi"), 10 ** 6)
     assert uses_two_level(jisph.SceneConfig(dr=0.01, preconditioner="two_level"), 10)
