@@ -107,7 +107,7 @@ class SceneConfig:
       preconditioner: of the PPE's CG. "jacobi", "two_level" (Brookshaw only: Jacobi plus an
         additive coarse correction over square aggregates, `_pressure.preconditioner`) or
         "auto" (two_level with the Brookshaw operator from `AUTO_TWO_LEVEL_MIN` particles).
-      coarse_size: the largest number of aggregates of "two_level" (default 64: per step 1.2-2x
+      coarse_size: the largest number of aggregates of "two_level" (default 64: per step 1.4-2.1x
         faster than 512 in moving flows of 2k-10k particles, though CG takes 1.6-2.2x the
         iterations; decisions.md D14).
       static_solid_pairs: find the pairs between two solid particles once (walls and dummies

@@ -10,28 +10,22 @@ single figures here carry that noise.
 from __future__ import annotations
 
 import dataclasses
-import time
 import warnings
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 import jisph
 from jisph import _pressure as P
 
+from .._common import timings
+
 K = 40  # applications per loop
 
 
-def _median_ms(fn, *args, k=9):
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(k):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts))
+def _median_ms(fn, *args):
+    return 1e3 * timings(fn, *args, reps=9)[1]
 
 
 def _capture(sim, config):

@@ -10,8 +10,6 @@ loop's 40 iterations) and per explicit-inverse mat-vec, for n = 64 ... 512.
 
 from __future__ import annotations
 
-import time
-
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -20,17 +18,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
+from .._common import timings  # noqa: E402
+
 K = 40
 
 
 def _time(fn, *args):
-    fn(*args).block_until_ready()
-    ts = []
-    for _ in range(7):
-        t0 = time.perf_counter()
-        fn(*args).block_until_ready()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)) / K * 1e3
+    """Median ms per application of the loop's `K`."""
+    return timings(fn, *args, reps=7)[1] / K * 1e3
 
 
 def _loop(apply, x):
