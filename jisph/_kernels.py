@@ -26,12 +26,13 @@ def safe_norm(d2):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, d2, 1.0)), 0.0)
 
 
-def w(r, h):
-    """Kernel value W(r, h)."""
+def w(r, h, xp=jnp):
+    """Kernel value W(r, h). `xp=numpy` evaluates it on the host (the level and front readings,
+    `_reading`): jax.numpy on host arrays of a new shape compiles anew at every call."""
     q = r / h
     inner = 1.0 - 1.5 * q**2 + 0.75 * q**3
-    outer = 0.25 * jnp.clip(2.0 - q, 0.0) ** 3
-    return sigma(h) * jnp.where(q < 1.0, inner, outer)
+    outer = 0.25 * xp.clip(2.0 - q, 0.0, None) ** 3
+    return sigma(h) * xp.where(q < 1.0, inner, outer)
 
 
 def f(r, h):

@@ -50,7 +50,7 @@ def fraction_columns(xy, xs, y0, ny, dy, dr, h):
     dx = xs[i] - xy[j, 0]
     dyk = y0[i][:, None] + ks * dy - xy[j, 1][:, None]
     r = np.minimum(np.sqrt(dx[:, None] ** 2 + dyk**2), support)  # W(2h) = 0
-    w = np.asarray(K.w(r, h)) * dr * dr
+    w = K.w(r, h, xp=np) * dr * dr
     ok = (ks >= 0) & (ks < ny) & (w > 0)
     np.add.at(out, (np.broadcast_to(i[:, None], ks.shape)[ok], ks[ok]), w[ok])
     return out

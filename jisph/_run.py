@@ -56,7 +56,7 @@ def probe_pressure(position, pressure, kind, active, probes, h):
     x = np.asarray(position)[fl]
     p = np.asarray(pressure)[fl]
     r = np.linalg.norm(x[None, :, :] - probes[:, None, :], axis=-1)
-    w = np.asarray(K.w(np.minimum(r, K.SUPPORT * h), h))
+    w = K.w(np.minimum(r, K.SUPPORT * h), h, xp=np)
     w = np.where(r < K.SUPPORT * h, w, 0.0)
     total = w.sum(axis=1)
     return (w * p).sum(axis=1) / np.where(total > 0, total, 1.0)  # dry: 0

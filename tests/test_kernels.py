@@ -63,3 +63,16 @@ def test_support_and_zero_distance_are_finite():
 def test_lattice_density_close_to_rho0():
     rho = float(K.lattice_density(jnp.asarray(1.2), jnp.asarray(1000.0)))
     assert abs(rho - 1000.0) < 3.0
+
+
+def test_host_kernel_is_the_traced_kernel():
+    """`w(r, h, xp=numpy)` (the level, front and probe readings, on the host every sample) is
+    the same formula as the traced kernel, and stays a numpy array (jax.numpy on host arrays
+    of a new shape compiled anew at every sample: 564 compiles in 0.4 s of Buchner's tank)."""
+    h = 0.012
+    r = np.linspace(0.0, 2.5 * h, 301)
+    host = K.w(r, h, xp=np)
+    assert type(host) is np.ndarray
+    np.testing.assert_allclose(host, np.asarray(K.w(jnp.asarray(r), h)), rtol=1e-13,
+                               atol=1e-13 * K.sigma(h))  # XLA rounds 2 - q otherwise
+    assert host[-1] == 0.0 and host[0] == pytest.approx(K.sigma(h), rel=1e-15)

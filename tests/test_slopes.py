@@ -18,13 +18,15 @@ HUMP_POOL = pathlib.Path(__file__).parent / "data" / "still_hump.toml"
 
 def _first_step_acceleration(scene):
     """a/g of every fluid particle after one step from rest."""
+    import jax
     import jax.numpy as jnp
 
     from jisph._step import make_step
 
     sim = Simulation.from_scene(scene, chunk_steps=4)
     st = sim.state
-    step = make_step(sim.config, sim.spec, sim.pair_capacity, solids=sim.solids)
+    # compiled: one step run op by op took about 3x as long as compiling it (859 particles)
+    step = jax.jit(make_step(sim.config, sim.spec, sim.pair_capacity, solids=sim.solids))
     (s1, _, code), _ = step((st, sim.nbrs, jnp.zeros((), jnp.int32)), sim.params,
                             st.time + 1e3)
     assert int(code) == 0
