@@ -28,7 +28,8 @@ def safe_norm(d2):
 
 def w(r, h, xp=jnp):
     """Kernel value W(r, h). `xp=numpy` evaluates it on the host (the level and front readings,
-    `_reading`): jax.numpy on host arrays of a new shape compiles anew at every call."""
+    `_reading`; decisions.md D7): jax.numpy on host arrays of a new shape compiles anew at
+    every call."""
     q = r / h
     inner = 1.0 - 1.5 * q**2 + 0.75 * q**3
     outer = 0.25 * xp.clip(2.0 - q, 0.0, None) ** 3
