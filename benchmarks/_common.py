@@ -1,7 +1,10 @@
-"""Helpers shared by the benchmarks: the machine's CPU model and repeated timings."""
+"""Helpers shared by the benchmarks: the machine's CPU model, a tree's commit and repeated
+timings."""
 
 from __future__ import annotations
 
+import pathlib
+import subprocess
 import time
 
 
@@ -14,6 +17,17 @@ def cpu_model() -> str:
     except OSError:
         pass
     return "unknown CPU"
+
+
+def commit_of(tree: pathlib.Path, dirty_paths=("jisph", "cases")) -> str:
+    """The short commit of the git tree `tree`, with "+dirty" where `dirty_paths` hold
+    uncommitted changes (the code a timing ran, not the docs beside it)."""
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tree), *args], capture_output=True,
+                              text=True).stdout.strip()
+
+    dirty = git("status", "--porcelain", "--", *dirty_paths)
+    return git("rev-parse", "--short", "HEAD") + ("+dirty" if dirty else "")
 
 
 def timings(fn, *args, reps: int = 5) -> tuple[float, float]:

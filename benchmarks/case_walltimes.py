@@ -23,6 +23,8 @@ import subprocess
 import sys
 import time
 
+from ._common import commit_of
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "case_walltimes.json"
 # simulated time at the end of the timed window (s); it starts at 0.01 s
@@ -77,10 +79,7 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", default=None)
     args = ap.parse_args(argv)
     old = args.old.resolve()
-    old_commit = subprocess.run(["git", "-C", str(old), "rev-parse", "--short", "HEAD"],
-                                capture_output=True, text=True).stdout.strip()
-    new_commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                                capture_output=True, text=True).stdout.strip()
+    old_commit, new_commit = commit_of(old), commit_of(ROOT)
     cases = args.only or list(WINDOWS)
     result = dict(old=old_commit, new=new_commit, machine=f"{platform.node()}, "
                   f"{os.cpu_count()} cores", started=time.strftime("%Y-%m-%d %H:%M UTC",

@@ -24,19 +24,11 @@ import sys
 import tempfile
 import time
 
-from ._common import cpu_model
+from ._common import commit_of, cpu_model
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "main_job.json"
 CASE = "ozmen_cagatay_2014"
-
-
-def _commit(tree: pathlib.Path) -> str:
-    r = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"],
-                       capture_output=True, text=True)
-    dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--", "jisph",
-                            "cases"], capture_output=True, text=True).stdout.strip()
-    return r.stdout.strip() + ("+dirty" if dirty else "")
 
 
 def run_once(tree: pathlib.Path, out: pathlib.Path) -> dict:
@@ -45,7 +37,7 @@ def run_once(tree: pathlib.Path, out: pathlib.Path) -> dict:
     p = subprocess.run([sys.executable, "-m", "jisph", "run", CASE, "--out", str(out),
                         "--quiet"], cwd=tree, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    row = dict(tree=str(tree), commit=_commit(tree), rc=p.returncode, wall_s=round(wall, 1))
+    row = dict(tree=str(tree), commit=commit_of(tree), rc=p.returncode, wall_s=round(wall, 1))
     if p.returncode != 0:
         row["stderr_tail"] = p.stderr[-2000:]
         return row
@@ -75,6 +67,11 @@ def main(argv=None):
         shutil.rmtree(scratch, ignore_errors=True)
     best = {k: min(r["wall_s"] for r in rows if r["label"] == k and r["rc"] == 0)
             for k in trees if any(r["label"] == k and r["rc"] == 0 for r in rows)}
+    per_round = []
+    for rnd in range(args.rounds):
+        pair = {r["label"]: r for r in rows if r["round"] == rnd and r["rc"] == 0}
+        per_round.append(round(pair["old"]["wall_s"] / pair["new"]["wall_s"], 2)
+                         if len(pair) == 2 else None)
     result = dict(
         what=f"`python -m jisph run {CASE} --out DIR --quiet` end to end (start-up, "
              "compilation, run, frames, plots, comparison), old tree and new alternated, each "
@@ -82,10 +79,11 @@ def main(argv=None):
         machine=dict(cpu=cpu_model(), cores=os.cpu_count(), python=platform.python_version(),
                      load_average_at_end=list(os.getloadavg())),
         date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        rows=rows, best_wall_s=best,
-        old_over_new=(round(best["old"] / best["new"], 2) if len(best) == 2 else None))
+        rows=rows, best_wall_s=best, old_over_new_per_round=per_round,
+        old_over_new_best=(round(best["old"] / best["new"], 2) if len(best) == 2 else None))
     OUT.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"old / new = {result['old_over_new']}  ({best})  -> {OUT}")
+    print(f"old / new per round {per_round}, best against best "
+          f"{result['old_over_new_best']}  ({best})  -> {OUT}")
 
 
 if __name__ == "__main__":

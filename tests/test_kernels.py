@@ -74,5 +74,5 @@ def test_host_kernel_is_the_traced_kernel():
     host = K.w(r, h, xp=np)
     assert type(host) is np.ndarray
     np.testing.assert_allclose(host, np.asarray(K.w(jnp.asarray(r), h)), rtol=1e-13,
-                               atol=1e-13 * K.sigma(h))  # XLA rounds 2 - q otherwise
+                               atol=1e-13 * K.sigma(h))  # XLA and numpy round near q = 2 apart
     assert host[-1] == 0.0 and host[0] == pytest.approx(K.sigma(h), rel=1e-15)
