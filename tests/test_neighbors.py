@@ -83,13 +83,17 @@ def test_forced_overflow_recovers_with_same_trajectory():
     ample = Simulation.from_scene(_collapse(), chunk_steps=32)
     ref = ample.advance(t_end)
     assert not ample.reallocations
-    tiny = Simulation.from_scene(_collapse(), chunk_steps=32, pair_capacity=6, neighbor_capacity=8)
+    # just under what the collapse needs (about 20 pair and 40 list slots): both tables
+    # overflow in the first chunk and one growth (x1.5) covers them, so one recompile
+    tiny = Simulation.from_scene(_collapse(), chunk_steps=32, pair_capacity=14,
+                                 neighbor_capacity=30)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         got = tiny.advance(t_end)
     kinds = {r["code"] for r in tiny.reallocations}
     assert any("PAIR_OVERFLOW" in k for k in kinds)
     assert any("NEIGHBOR_OVERFLOW" in k for k in kinds)
+    assert tiny.capacities[2] > 14 and tiny.capacities[0] > 30
     assert any(issubclass(x.category, jisph.CapacityWarning) for x in w)
     assert int(got.step) == int(ref.step)
     np.testing.assert_allclose(np.asarray(got.position), np.asarray(ref.position),

@@ -292,8 +292,10 @@ def test_static_solid_pairs_give_the_same_trajectory_and_recover_from_overflow()
     runs = []
     for sc, squeeze in ((off, False), (scene, False), (scene, True)):
         sim = Simulation.from_scene(sc, chunk_steps=32)
-        if squeeze:
-            sim.solids = sim.solids.with_capacities([1] * len(sim.solids.blocks))
+        if squeeze:  # a third of the slots allocated: below what the collapse needs, and
+            # one growth (x1.5) covers it, so the chunk recompiles once
+            squeezed = [max(1, c // 3) for c in sim.solids.capacities]
+            sim.solids = sim.solids.with_capacities(squeezed)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             state = sim.advance(0.06)
@@ -304,7 +306,7 @@ def test_static_solid_pairs_give_the_same_trajectory_and_recover_from_overflow()
     assert s0 is None and s1 is not None and not g1
     assert len(s1.blocks) == 2  # the wall line and the dummies, each with its own slots
     assert g2 and "PAIR_OVERFLOW" in str(g2[0].message)
-    assert min(s2.capacities) > 1
+    assert all(c > q for c, q in zip(s2.capacities, squeezed))
     assert n0 == n1 == n2 > 50
     for x, p in ((x1, p1), (x2, p2)):
         assert np.abs(x - x0).max() < 1e-13
