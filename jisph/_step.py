@@ -93,7 +93,7 @@ class SceneConfig:
       max_step_displacement: largest displacement per step, in dr, that the neighbour list
         covers. With the adaptive time step a step past it is rejected and retried with half
         the Δt (StepInfo.rejected); with eq. (10) it stops the run (STEP_TOO_LARGE).
-      skin: jax-md dr_threshold in dr.
+      skin: jax-md dr_threshold in dr (0.9: decisions.md D15).
       dt_max: upper bound of Δt (s), or None.
       gate: ``(rows, lift)``: the solid particles `rows` (the wall and dummy lines of a gate,
         `_geometry.add_body`) move upwards at `Params.gate_speed` from t = 0 until they have
@@ -127,7 +127,7 @@ class SceneConfig:
     cg_rtol: float = 0.0
     cg_maxiter: int = 1000
     max_step_displacement: float = 0.25
-    skin: float = 0.6
+    skin: float = 0.9
     dt_max: Optional[float] = None
     bed_polyline: Optional[tuple] = None
     gate: Optional[tuple] = None
