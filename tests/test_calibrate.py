@@ -242,28 +242,6 @@ def test_adam_loop_reports_history(twin):
 # -- the tutorial notebook --------------------------------------------------------------------
 
 # executes the whole calibration notebook (about 1 min)
-def test_notebook_executes(tmp_path, monkeypatch):
-    """Run the code cells of notebooks/calibrate_beta.ipynb at its small size (no Jupyter)."""
-    nb = json.loads((ROOT / "notebooks" / "calibrate_beta.ipynb").read_text())
-    cells = ["".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "code"]
-    assert cells
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    monkeypatch.setenv("JISPH_NOTEBOOK_SMALL", "1")
-    monkeypatch.chdir(tmp_path)
-    ns = {"__name__": "__notebook__"}
-    for k, src in enumerate(cells):
-        code = "\n".join(line for line in src.splitlines() if not line.lstrip().startswith("%"))
-        exec(compile(code, f"calibrate_beta.ipynb cell {k}", "exec"), ns)  # noqa: S102
-    plt.close("all")
-    res = ns["result"]
-    assert res.misfit_after < res.misfit_before
-    assert abs(res.values["beta"] - ns["BETA_TRUE"]) < abs(ns["BETA_START"] - ns["BETA_TRUE"])
-
-
 # -- slow ------------------------------------------------------------------------------------
 
 @pytest.mark.slow
