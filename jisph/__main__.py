@@ -202,7 +202,8 @@ def _calibrate(args):
         # several cases: one joint objective through the batched rollout (`_rollout.BatchRollout`)
         obj = Objective(scenes if len(scenes) > 1 else scene,
                         datas if len(scenes) > 1 else data, scene.params, names,
-                        checkpoint=args.checkpoint, weights=weights, rollout_kwargs=kw)
+                        checkpoint=args.checkpoint, weights=weights, rollout_kwargs=kw,
+                        secant_step=args.secant)
     except (CaseError, ValueError, FileExistsError) as e:
         _fail(str(e))
 
@@ -220,6 +221,8 @@ def _calibrate(args):
                    experiments=[dict(case=c.name, case_file=str(c.path), t_end=c.t_end,
                                      points=int(len(d["t"]))) for c, d in zip(cases, datas)],
                    parameters=names, optimizer=args.optimizer, start=start,
+                   jacobian=("forward mode" if args.secant is None
+                             else f"secant over {args.secant:g} in theta"),
                    calibrated=res.values, misfit_before_m=res.misfit_before,
                    misfit_after_m=res.misfit_after, evaluations=res.evaluations,
                    rollout_steps=res.n_steps, points=int(len(data["t"])),
@@ -381,6 +384,10 @@ def main(argv=None):
     ca.add_argument("--learning-rate", type=float, default=0.1, help="for adam")
     ca.add_argument("--checkpoint", default="sqrt", help="none, step or sqrt (reverse mode)")
     ca.add_argument("--dt-max", type=float, help="fixed step of the rollout (s)")
+    ca.add_argument("--secant", type=float, metavar="STEP",
+                    help="Gauss-Newton's Jacobian as a secant over STEP in the unconstrained "
+                         "parameter (0.5: a 65 %% change of a positive one) instead of forward "
+                         "mode; for long rollouts whose tangents grow (docs/decisions.md D16)")
     ca.add_argument("--dr", type=float)
     ca.add_argument("--t-end", type=float)
     ca.add_argument("--dtype")

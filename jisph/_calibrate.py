@@ -180,7 +180,13 @@ class Objective:
 
     def __init__(self, scene_or_case, data, params0: Optional[Params] = None,
                  parameters: Sequence[str] = ("beta", "mu"), bounds: Optional[dict] = None,
-                 checkpoint: str = "sqrt", weights=None, rollout_kwargs: Optional[dict] = None):
+                 checkpoint: str = "sqrt", weights=None, rollout_kwargs: Optional[dict] = None,
+                 secant_step: Optional[float] = None):
+        if secant_step is not None and not (isinstance(secant_step, (int, float))
+                                            and math.isfinite(secant_step) and secant_step > 0):
+            raise ValueError(f"secant_step = {secant_step!r}: allowed None (forward-mode "
+                             "tangents) or a step in θ > 0 (e.g. 0.5)")
+        self.secant_step = None if secant_step is None else float(secant_step)
         multi = isinstance(scene_or_case, (list, tuple)) or hasattr(scene_or_case, "scenes")
         if multi:  # several experiments: one BatchRollout (`_rollout.BatchRollout`)
 
@@ -268,6 +274,7 @@ class Objective:
             return {n: dr[i] for i, n in enumerate(names)}, (r[0], lv[0], info)
 
         self._jac = jax.jit(jacobian)
+        self._res = jax.jit(residuals)
 
     # -- parameter maps --------------------------------------------------------------------
     def theta(self, values: dict) -> dict:
@@ -302,12 +309,41 @@ class Objective:
 
     def residual_jacobian(self, theta: dict, what: str = "objective"):
         """``(loss, r[M], J{name: [M]}, levels, info)``: weighted residuals r (loss = Σ r²) and
-        their Jacobian in θ by forward mode (one tangent per parameter)."""
+        their Jacobian in θ: by forward mode (one tangent per parameter), or with
+        `secant_step` h the one-sided secant (r(θ + h e_n) − r(θ)) / h (decisions.md D16)."""
+        if self.secant_step is not None:
+            loss, r, lv, info = self.residuals(theta, what)
+            return loss, r, self.secant_jacobian(theta, r, what), lv, info
         jac, (r, lv, info) = self._jac(theta, self.rollout.state, self.rollout.nbrs)
         self.rollout.check(info, what)
         r = np.asarray(r)
         return (float(np.sum(r * r)), r, {n: np.asarray(jac[n]) for n in self.parameters},
                 np.asarray(lv), info)
+
+    def residuals(self, theta: dict, what: str = "objective"):
+        """``(loss, r[M], levels, info)``: one forward rollout, no derivative."""
+        r, (_, lv, info) = self._res(theta, self.rollout.state, self.rollout.nbrs)
+        self.rollout.check(info, what)
+        r = np.asarray(r)
+        return float(np.sum(r * r)), r, np.asarray(lv), info
+
+    def secant_jacobian(self, theta: dict, r, what: str = "objective",
+                        step: Optional[float] = None) -> dict:
+        """``{name: (r(θ + h e_n) − r(θ)) / h}``: one forward rollout per parameter, h =
+        `step` (default `secant_step`) in θ (for a parameter bounded below, θ = ln(v − lo): h
+        = 0.5 is a 65 % change). The slope of the residuals over h, not at a point: in long
+        rollouts whose tangents grow with the steps (an impact, a bore) it is the trend a
+        step of that size sees (D16)."""
+        h = self.secant_step if step is None else float(step)
+        if h is None:
+            raise ValueError("secant_jacobian needs a step (Objective(secant_step=...))")
+        jac = {}
+        for n in self.parameters:
+            shifted = dict(theta)
+            shifted[n] = theta[n] + h
+            _, r_n, _, _ = self.residuals(shifted, f"{what}, secant in {n}")
+            jac[n] = (r_n - np.asarray(r)) / h
+        return jac
 
     def identifiability(self, result: CalibrationResult) -> dict:
         """`identifiability` at the start and at the calibrated values of `result`:
@@ -386,9 +422,10 @@ class Objective:
         return hist.result(len(hist.loss))
 
     def _gauss_newton(self, steps, progress, start, lam=1e-2, max_step=1.5, xtol=1e-7):
-        """Levenberg-Marquardt on the residuals with forward-mode Jacobians.
+        """Levenberg-Marquardt on the residuals with forward-mode Jacobians (or secants).
 
-        Each evaluation is one forward run with P tangents. A trial step
+        Each evaluation is one forward run with P tangents; with `secant_step` one forward
+        run, and P more where the step is accepted (and at the start). A trial step
         δ = −(JᵀJ + λ diag JᵀJ)⁻¹ Jᵀr (|δ| capped at a trust radius in θ, at most
         `max_step`) is accepted if it lowers the loss (λ /= 3, the radius doubles up to
         `max_step`), else rejected (λ *= 4, the radius halves to below the step just tried:
@@ -418,10 +455,15 @@ class Objective:
             if size > radius:
                 delta *= radius / size
             trial = {n: theta[n] + delta[i] for i, n in enumerate(parameters)}
-            loss_t, r_t, jac_t, lv_t, _ = self.residual_jacobian(
-                trial, f"calibration evaluation {evaluations}")
+            what = f"calibration evaluation {evaluations}"
+            if self.secant_step is None:
+                loss_t, r_t, jac_t, lv_t, _ = self.residual_jacobian(trial, what)
+            else:  # the secant's P further rollouts only where the trial is kept
+                loss_t, r_t, lv_t, _ = self.residuals(trial, what)
             evaluations += 1
             if loss_t < loss:
+                if self.secant_step is not None:
+                    jac_t = self.secant_jacobian(trial, r_t, what)
                 theta, loss, r, jac = trial, loss_t, r_t, jac_t
                 lam = max(lam / 3.0, 1e-9)
                 radius = min(max_step, 2.0 * radius)
@@ -495,7 +537,8 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
               parameters: Sequence[str] = ("beta", "mu"), optimizer=None, steps: int = 40,
               bounds: Optional[dict] = None, checkpoint: str = "sqrt", weights=None,
               progress: bool | Callable = True, rollout_kwargs: Optional[dict] = None,
-              learning_rate: float = 0.1) -> CalibrationResult:
+              learning_rate: float = 0.1, secant_step: Optional[float] = None
+              ) -> CalibrationResult:
     """Calibrate `parameters` of `Params` by gradient against measured levels.
 
     Args:
@@ -520,13 +563,16 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
       progress: print a line per iterate (True), stay quiet (False), or a callable
         ``progress(iteration, loss, values, grads)``.
       rollout_kwargs: passed to `Rollout` (dt_max, capacity_factor, level_width, bed, ...).
+      secant_step: None (default): Gauss-Newton's Jacobian by forward mode; a step h in θ:
+        the secant (r(θ + h e_n) − r(θ)) / h, for long rollouts whose tangents grow with the
+        steps (decisions.md D16).
 
     Returns a `CalibrationResult` holding the evaluated iterate with the lowest loss. The
     loss is the mean squared level misfit (m²) at the data points, the misfit its root (m);
     a rollout that overflows a table or fails raises `RolloutError`.
     """
     obj = Objective(scene_or_case, data, params0, parameters, bounds, checkpoint, weights,
-                    rollout_kwargs)
+                    rollout_kwargs, secant_step)
     return obj.calibrate(optimizer, steps, progress, learning_rate)
 
 

@@ -139,6 +139,33 @@ def twin():
             "evaluated": {}}
 
 
+def test_secant_jacobian_tends_to_the_tangents_and_gauss_newton_descends_with_it(twin):
+    """`Objective.secant_jacobian` (D16) is the forward-mode Jacobian as its step goes to 0
+    (one-sided: an O(h) error), and Gauss-Newton with `secant_step` lowers the twin misfit
+    (its trials judged on one forward run each)."""
+    obj = twin["objective"]("none")
+    theta = obj.theta({})
+    loss, r, jac, _, _ = obj.residual_jacobian(theta)
+    loss_r, r_r, _, _ = obj.residuals(theta)
+    assert loss_r == pytest.approx(loss, rel=1e-12)
+    for name in ("beta", "mu"):
+        errs = []
+        for h in (1e-4, 1e-5):
+            sec = obj.secant_jacobian(theta, r_r, step=h)[name]
+            errs.append(np.linalg.norm(sec - jac[name]) / np.linalg.norm(jac[name]))
+        print(name, errs)
+        assert errs[1] < 1e-3, (name, errs)
+    with pytest.raises(ValueError, match="secant_step = -1"):
+        C.Objective(twin["scene"], (np.zeros(1), np.zeros(1), np.zeros(1)), parameters=("mu",),
+                    secant_step=-1)
+    sec_obj = C.Objective(twin["scene"], (obj.t, obj.x, obj.y), obj.params0, ("beta", "mu"),
+                          checkpoint="none", rollout_kwargs=KW, secant_step=0.05)
+    res = sec_obj.calibrate("gauss-newton", steps=2, progress=False)
+    print(res.values, res.misfit_before, res.misfit_after)
+    assert res.misfit_before == pytest.approx(math.sqrt(loss), rel=1e-9)
+    assert res.misfit_after < 0.5 * res.misfit_before
+
+
 def _evaluate(twin, checkpoint):
     if checkpoint not in twin["evaluated"]:
         twin["evaluated"][checkpoint] = twin["objective"](checkpoint).evaluate()
