@@ -24,7 +24,7 @@ from ._output import RunDirectory, atomic_write_text, check_output_dir, write_cs
 from ._run import load_result, measure_level, read_case_file, simulate
 from ._report import animate, plot_result, summary_line, write_outputs
 from ._ensemble import grid_points, params_grid, simulate_batch
-from ._calibrate import (Objective, RolloutError, case_data_points, holdout_mask,
+from ._calibrate import (Objective, RolloutError, case_bed, case_data_points, holdout_mask,
                          misfit_summary)
 from ._version import __version__
 
@@ -193,6 +193,8 @@ def _calibrate(args):
         held = holdout_mask(args.holdout or [], data["t"], data["x"])
         weights = (~held).astype(float) if held.any() else None
         kw = {} if args.dt_max is None else dict(dt_max=args.dt_max)
+        if len(cases) == 1 and case_bed(cases[0]) is not None:
+            kw["bed"] = case_bed(cases[0])  # levels above the datum, as the data are read
         if args.optimizer not in ("gauss-newton", "adam"):
             raise ValueError(f"--optimizer {args.optimizer!r}; allowed: gauss-newton, adam")
         if not args.steps >= 1:

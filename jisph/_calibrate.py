@@ -49,6 +49,7 @@ Params.surface_width around β ρ0), and `calibrate` refuses to calibrate β on 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import pathlib
 import time as _time
@@ -802,6 +803,17 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
                          "needs 'level', 'depth' or 'profiles' data)")
     return dict(t=np.concatenate(ts), x=np.concatenate(xs), level=np.concatenate(ys),
                 source=np.asarray(src), bed=np.concatenate(beds))
+
+
+def case_bed(case) -> Optional[Callable]:
+    """The bed elevation of a case's channel as a traceable ``bed(x)`` (`_scenes.
+    bed_elevation` in jax.numpy), for a rollout's `LevelGauge` (``rollout_kwargs={"bed":
+    ...}``); None for a flat bed. `case_data_points` adds the same bed to "depth" data, so
+    computed and measured levels are both above the datum."""
+    poly = bed_polyline(case)
+    if not case["geometry"]["bed"]:
+        return None
+    return functools.partial(bed_elevation, poly, xp=jnp)
 
 
 def _resolve(scene_or_case):

@@ -221,20 +221,21 @@ def bed_polyline(case):
     return np.array(out, dtype=float)
 
 
-def bed_elevation(polyline, x):
+def bed_elevation(polyline, x, xp=np):
     """Bed elevation at x from a channel polyline (the highest solid surface below the water:
-    on a vertical face, its top)."""
+    on a vertical face, its top). `xp` = numpy (host) or jax.numpy (traced: the bed a
+    calibration rollout adds to its levels, `_calibrate.case_bed`); the same formula."""
     poly = np.asarray(polyline, float)
     inner = poly[1:-1] if len(poly) > 2 else poly
-    x = np.asarray(x, float)
+    x = xp.asarray(x) if xp is not np else np.asarray(x, float)
     xs, ys = inner[:, 0], inner[:, 1]
-    out = np.zeros_like(x)
+    out = xp.zeros_like(x)
     for a, b, ya, yb in zip(xs[:-1], xs[1:], ys[:-1], ys[1:]):
         if b > a:
             inside = (x >= a) & (x <= b)
-            out = np.where(inside, np.maximum(out, ya + (yb - ya) * (x - a) / (b - a)), out)
+            out = xp.where(inside, xp.maximum(out, ya + (yb - ya) * (x - a) / (b - a)), out)
         else:  # vertical face
-            out = np.where(np.abs(x - a) < 1e-12, np.maximum(out, max(ya, yb)), out)
+            out = xp.where(xp.abs(x - a) < 1e-12, xp.maximum(out, max(ya, yb)), out)
     return out
 
 

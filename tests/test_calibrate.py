@@ -298,3 +298,20 @@ def test_spheric_test5_calibration(tmp_path):
     assert s["misfit_fit_m"]["after"] < s["misfit_fit_m"]["before"]
     assert s["misfit_held_out_m"]["after"] <= s["misfit_held_out_m"]["before"]
 
+
+
+def test_case_bed_is_the_bed_the_data_are_read_over():
+    """A calibration's levels are above the datum like its data (`case_data_points` adds the
+    bed to "depth" data): `case_bed` is `_scenes.bed_elevation` traced, on the bump and off
+    it, and None on a flat bed. Before it, `jisph calibrate cadam_bump` compared depths with
+    levels at the crest gauge (computed 0.19 m against measured 0.52 m)."""
+    from jisph._scenes import bed_elevation, bed_polyline
+
+    case = jisph.load_case("cadam_bump")
+    bed = C.case_bed(case)
+    x = np.array([19.5, 25.5, 27.0, 28.5, 30.0, 35.5])
+    want = bed_elevation(bed_polyline(case), x)
+    assert want[3] == pytest.approx(0.4) and want[0] == 0.0 and 0.1 < want[2] < 0.3
+    got = np.asarray(jax.jit(bed)(jnp.asarray(x)))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+    assert C.case_bed(jisph.load_case("spheric_test5")) is None
