@@ -193,8 +193,12 @@ def _calibrate(args):
         held = holdout_mask(args.holdout or [], data["t"], data["x"])
         weights = (~held).astype(float) if held.any() else None
         kw = {} if args.dt_max is None else dict(dt_max=args.dt_max)
-        if len(cases) == 1 and case_bed(cases[0]) is not None:
-            kw["bed"] = case_bed(cases[0])  # levels above the datum, as the data are read
+        # computed levels above the datum, as `case_data_points` reads the data
+        beds = [case_bed(c) for c in cases]
+        if len(cases) == 1 and beds[0] is not None:
+            kw["bed"] = beds[0]
+        elif any(b is not None for b in beds):  # a joint fit: one gauge per experiment
+            kw["gauges"] = [dict(bed=b) for b in beds]
         if args.optimizer not in ("gauss-newton", "adam"):
             raise ValueError(f"--optimizer {args.optimizer!r}; allowed: gauss-newton, adam")
         if not args.steps >= 1:

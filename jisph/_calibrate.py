@@ -184,6 +184,7 @@ class Objective:
                  checkpoint: str = "sqrt", weights=None, rollout_kwargs: Optional[dict] = None,
                  secant_step: Optional[float] = None):
         if secant_step is not None and not (isinstance(secant_step, (int, float))
+                                            and not isinstance(secant_step, bool)
                                             and math.isfinite(secant_step) and secant_step > 0):
             raise ValueError(f"secant_step = {secant_step!r}: allowed None (forward-mode "
                              "tangents) or a step in θ > 0 (e.g. 0.5)")
@@ -778,7 +779,8 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
     x inside the channel (and ≤ x_max), "level" and "depth" depths > 2 dr (a depth becomes a
     level: + the bed elevation at x, which ``bed`` holds, 0 for the other kinds, so that
     eq. (22) divides by the measured quantity, `misfit_summary`); overturned parts of
-    digitised profiles are dropped (the smooth level is a depth). Raises ValueError naming
+    digitised profiles are dropped (the smooth level is a depth). A rollout compared with
+    these points needs the case's bed in its gauge (`case_bed`). Raises ValueError naming
     the case when nothing is left."""
 
     t_end = case.t_end if t_end is None else float(t_end)
@@ -810,10 +812,9 @@ def case_bed(case) -> Optional[Callable]:
     bed_elevation` in jax.numpy), for a rollout's `LevelGauge` (``rollout_kwargs={"bed":
     ...}``); None for a flat bed. `case_data_points` adds the same bed to "depth" data, so
     computed and measured levels are both above the datum."""
-    poly = bed_polyline(case)
     if not case["geometry"]["bed"]:
         return None
-    return functools.partial(bed_elevation, poly, xp=jnp)
+    return functools.partial(bed_elevation, bed_polyline(case), xp=jnp)
 
 
 def _resolve(scene_or_case):

@@ -10,19 +10,28 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
-def test_quickstart_executes(tmp_path, monkeypatch):
+def _execute(name, tmp_path, monkeypatch) -> dict:
+    """Run the code cells of notebooks/NAME at its small size (IPython magics dropped) in
+    `tmp_path`; returns the namespace. The figures stay open for the caller."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    nb = json.loads((ROOT / "notebooks" / "quickstart.ipynb").read_text())
+    nb = json.loads((ROOT / "notebooks" / name).read_text())
     cells = ["".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "code"]
+    assert cells
     monkeypatch.setenv("JISPH_NOTEBOOK_SMALL", "1")
     monkeypatch.chdir(tmp_path)
     ns = {"__name__": "__notebook__"}
     for k, src in enumerate(cells):
-        exec(compile(src, f"quickstart.ipynb cell {k}", "exec"), ns)  # noqa: S102
+        code = "\n".join(line for line in src.splitlines() if not line.lstrip().startswith("%"))
+        exec(compile(code, f"{name} cell {k}", "exec"), ns)  # noqa: S102
+    return ns
+
+
+def test_quickstart_executes(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    ns = _execute("quickstart.ipynb", tmp_path, monkeypatch)
     figs = [plt.figure(n) for n in plt.get_fignums()]
     assert len(figs) >= 4  # scene, flow, levels, comparison
     plt.close("all")
@@ -36,20 +45,10 @@ def test_calibration_notebook_executes(tmp_path, monkeypatch):
     """notebooks/calibrate_beta.ipynb at its small size: the twin experiment moves β toward
     the truth; the calibration against SPHERIC Test 5's measured profiles reports the fitted
     and held-out points apart and the identifiability of β and μ."""
-    import matplotlib
+    import matplotlib.pyplot as plt
     import numpy as np
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    nb = json.loads((ROOT / "notebooks" / "calibrate_beta.ipynb").read_text())
-    cells = ["".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "code"]
-    monkeypatch.setenv("JISPH_NOTEBOOK_SMALL", "1")
-    monkeypatch.chdir(tmp_path)
-    ns = {"__name__": "__notebook__"}
-    for k, src in enumerate(cells):
-        code = "\n".join(line for line in src.splitlines() if not line.lstrip().startswith("%"))
-        exec(compile(code, f"calibrate_beta.ipynb cell {k}", "exec"), ns)  # noqa: S102
+    ns = _execute("calibrate_beta.ipynb", tmp_path, monkeypatch)
     plt.close("all")
     res = ns["result"]
     assert res.misfit_after < res.misfit_before
