@@ -12,7 +12,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from ._calibrate import (CalibrationResult, Objective, calibrate, case_bed,  # noqa: E402
+from ._calibrate import (CalibrationResult, Objective, calibrate,  # noqa: E402
                          case_data_points, holdout_mask, misfit_summary)
 from ._rollout import Rollout, RolloutError  # noqa: E402
 from ._cases import Case, CaseError, available_cases, load_case  # noqa: E402
@@ -34,7 +34,7 @@ from ._version import __version__  # noqa: E402,F401
 
 __all__ = [
     "CalibrationResult", "Case", "CaseError", "EnsembleResult", "Objective", "Result",
-    "Rollout", "RolloutError", "case_bed", "case_data_points", "holdout_mask", "misfit_summary",
+    "Rollout", "RolloutError", "case_data_points", "holdout_mask", "misfit_summary",
     "SceneBatch", "available_cases", "calibrate", "compare", "load_case", "load_result",
     "params_grid", "simulate", "simulate_batch", "stack_params", "stack_scenes",
     "CapacityWarning", "Code", "ConvergenceWarning", "LostWarning", "Geometry", "Kind",

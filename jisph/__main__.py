@@ -24,7 +24,7 @@ from ._output import RunDirectory, atomic_write_text, check_output_dir, write_cs
 from ._run import load_result, measure_level, read_case_file, simulate
 from ._report import animate, plot_result, summary_line, write_outputs
 from ._ensemble import grid_points, params_grid, simulate_batch
-from ._calibrate import (Objective, RolloutError, case_bed, case_data_points, holdout_mask,
+from ._calibrate import (Objective, RolloutError, case_data_points, holdout_mask,
                          misfit_summary)
 from ._version import __version__
 
@@ -193,12 +193,8 @@ def _calibrate(args):
         held = holdout_mask(args.holdout or [], data["t"], data["x"])
         weights = (~held).astype(float) if held.any() else None
         kw = {} if args.dt_max is None else dict(dt_max=args.dt_max)
-        # computed levels above the datum, as `case_data_points` reads the data
-        beds = [case_bed(c) for c in cases]
-        if len(cases) == 1 and beds[0] is not None:
-            kw["bed"] = beds[0]
-        elif any(b is not None for b in beds):  # a joint fit: one gauge per experiment
-            kw["gauges"] = [dict(bed=b) for b in beds]
+        # the rollouts' gauges read levels above each scene's own bed (`_rollout.scene_bed`),
+        # as `case_data_points` reads the data
         if args.optimizer not in ("gauss-newton", "adam"):
             raise ValueError(f"--optimizer {args.optimizer!r}; allowed: gauss-newton, adam")
         if not args.steps >= 1:

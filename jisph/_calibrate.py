@@ -49,7 +49,6 @@ Params.surface_width around β ρ0), and `calibrate` refuses to calibrate β on 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import pathlib
 import time as _time
@@ -779,9 +778,9 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
     x inside the channel (and ≤ x_max), "level" and "depth" depths > 2 dr (a depth becomes a
     level: + the bed elevation at x, which ``bed`` holds, 0 for the other kinds, so that
     eq. (22) divides by the measured quantity, `misfit_summary`); overturned parts of
-    digitised profiles are dropped (the smooth level is a depth). A rollout compared with
-    these points needs the case's bed in its gauge (`case_bed`). Raises ValueError naming
-    the case when nothing is left."""
+    digitised profiles are dropped (the smooth level is a depth). A rollout of the case's
+    scene reads its levels above the same bed (`_rollout.scene_bed`, its gauge's default).
+    Raises ValueError naming the case when nothing is left."""
 
     t_end = case.t_end if t_end is None else float(t_end)
     ts, xs, ys, src, beds = [], [], [], [], []
@@ -805,16 +804,6 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
                          "needs 'level', 'depth' or 'profiles' data)")
     return dict(t=np.concatenate(ts), x=np.concatenate(xs), level=np.concatenate(ys),
                 source=np.asarray(src), bed=np.concatenate(beds))
-
-
-def case_bed(case) -> Optional[Callable]:
-    """The bed elevation of a case's channel as a traceable ``bed(x)`` (`_scenes.
-    bed_elevation` in jax.numpy), for a rollout's `LevelGauge` (``rollout_kwargs={"bed":
-    ...}``); None for a flat bed. `case_data_points` adds the same bed to "depth" data, so
-    computed and measured levels are both above the datum."""
-    if not case["geometry"]["bed"]:
-        return None
-    return functools.partial(bed_elevation, bed_polyline(case), xp=jnp)
 
 
 def _resolve(scene_or_case):

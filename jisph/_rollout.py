@@ -64,6 +64,7 @@ vmapped rollout; with several devices the member axis is sharded (`_driver.Membe
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from typing import Callable, Optional, Sequence
@@ -79,6 +80,7 @@ from ._driver import MemberAxis, make_chunk, size_tables, stack_lists, tree_take
 from ._layout import SceneBatch, stack_scenes
 from ._pressure import make_cg_solve
 from ._results import FATAL, RECOVERABLE, Code, describe
+from ._scenes import bed_elevation
 from ._state import Kind, Params
 from ._step import make_step, surface_weight
 
@@ -159,9 +161,29 @@ def smooth_level(state, x, dr, x_range, width=2.0, bed=None):
     return gauge.level(x, state.position[:, 0], wt)
 
 
-def gauge_for(scene, width=2.0, bed=None, x_range=None) -> LevelGauge:
+def scene_bed(scene) -> Optional[Callable]:
+    """The bed elevation of a scene built from a case with a bumpy bed, traceable: ``bed(x)``
+    (`_scenes.bed_elevation` of the channel polyline in ``scene.info["bed"]``, in jax.numpy);
+    None for a flat bed or a scene without a case (a column collapse, a tank)."""
+    info = getattr(scene, "info", None) or {}
+    if not (info.get("geometry") or {}).get("bed"):
+        return None
+    return functools.partial(bed_elevation, info["bed"], xp=jnp)
+
+
+def gauge_for(scene, width=2.0, bed="scene", x_range=None) -> LevelGauge:
     """A `LevelGauge` for a scene: channel ends from the outer x extent of its solid polylines
-    (the tank's walls), unless `x_range` is given."""
+    (the tank's walls), unless `x_range` is given. `bed`: "scene" (default) the scene's own bed
+    (`scene_bed`: levels above the datum, as a case's data are), None a flat bed at y = 0 (the
+    gauge reads depths), or a traceable ``bed(x)``."""
+    if isinstance(bed, str):
+        if bed != "scene":
+            raise ValueError(f"bed = {bed!r}: allowed 'scene' (the scene's own bed), None (a "
+                             "flat bed at y = 0) or a traceable callable bed(x)")
+        bed = scene_bed(scene)
+    elif bed is not None and not callable(bed):
+        raise ValueError(f"bed = {bed!r}: allowed 'scene' (the scene's own bed), None (a flat "
+                         "bed at y = 0) or a traceable callable bed(x)")
     if x_range is None:
         pts = np.concatenate([np.asarray(p) for p in scene.geometry.polylines])
         x_range = (float(pts[:, 0].min()), float(pts[:, 0].max()))
@@ -245,13 +267,14 @@ class Rollout:
         need (they are not grown during a rollout; an overflow raises in `check`).
       segment_length: steps per checkpointed segment for "sqrt" (default ceil(sqrt(N))).
       inner_checkpoint: for "sqrt", also checkpoint each step inside a segment (default).
-      level_width, bed, x_range: of the `LevelGauge`.
+      level_width, bed, x_range: of the `LevelGauge` (`gauge_for`; by default the scene's own
+        bed, so that the levels are above the datum like a case's data).
       cg_rtol: override the scene's CG tolerance (the adjoint solve uses the same).
     """
 
     def __init__(self, scene, t_obs, x_obs, checkpoint: str = "none", dt_max=None,
                  capacity_factor: float = 1.5, segment_length: Optional[int] = None,
-                 level_width: float = 2.0, bed=None, x_range=None, cg_rtol=None,
+                 level_width: float = 2.0, bed="scene", x_range=None, cg_rtol=None,
                  params: Optional[Params] = None, inner_checkpoint: bool = True):
         self._configure(scene.config, scene.spec, checkpoint, cg_rtol)
         config = self.config
@@ -453,7 +476,8 @@ class BatchRollout(Rollout):
       shared: the `Params` fields that `levels(params)` sets for every member (the
         calibrated ones); the other fields are each member's own (its scene's params).
       devices: devices to shard the members over (default: all local devices if several).
-      gauges: per member `LevelGauge` keyword arguments (``width``, ``bed``, ``x_range``).
+      gauges: per member `gauge_for` keyword arguments (``width``, ``bed``, ``x_range``;
+        by default each member's own bed).
       Other arguments as `Rollout`; `dt_max` defaults to the smallest member default.
     """
 

@@ -224,7 +224,7 @@ def bed_polyline(case):
 def bed_elevation(polyline, x, xp=np):
     """Bed elevation at x from a channel polyline (the highest solid surface below the water:
     on a vertical face, its top). `xp` = numpy (host) or jax.numpy (traced: the bed a
-    calibration rollout adds to its levels, `_calibrate.case_bed`); the same formula."""
+    calibration rollout adds to its levels, `_rollout.scene_bed`); the same formula."""
     poly = np.asarray(polyline, float)
     inner = poly[1:-1] if len(poly) > 2 else poly
     x = xp.asarray(x) if xp is not np else np.asarray(x, float)

@@ -300,18 +300,28 @@ def test_spheric_test5_calibration(tmp_path):
 
 
 
-def test_case_bed_is_the_bed_the_data_are_read_over():
+def test_rollouts_read_levels_above_the_scenes_own_bed():
     """A calibration's levels are above the datum like its data (`case_data_points` adds the
-    bed to "depth" data): `case_bed` is `_scenes.bed_elevation` traced, on the bump and off
-    it, and None on a flat bed. Before it, `jisph calibrate cadam_bump` compared depths with
-    levels at the crest gauge (computed 0.19 m against measured 0.52 m)."""
+    bed to "depth" data): a rollout's gauge carries its scene's bed by default
+    (`_rollout.scene_bed`: `_scenes.bed_elevation` traced), on the bump and off it; None on a
+    flat bed; ``bed=None`` reads depths. Before it, `jisph calibrate cadam_bump` compared
+    depths with levels at the crest gauge (computed 0.19 m against measured 0.52 m)."""
+    from jisph._rollout import gauge_for, scene_bed
     from jisph._scenes import bed_elevation, bed_polyline
 
-    case = jisph.load_case("cadam_bump")
-    bed = C.case_bed(case)
+    case = jisph.load_case("cadam_bump", **{"resolution.dr": 0.1})
+    scene = case.build()
     x = np.array([19.5, 25.5, 27.0, 28.5, 30.0, 35.5])
     want = bed_elevation(bed_polyline(case), x)
     assert want[3] == pytest.approx(0.4) and want[0] == 0.0 and 0.1 < want[2] < 0.3
-    got = np.asarray(jax.jit(bed)(jnp.asarray(x)))
+    got = np.asarray(jax.jit(scene_bed(scene))(jnp.asarray(x)))
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
-    assert C.case_bed(jisph.load_case("spheric_test5")) is None
+    gauge, flat = gauge_for(scene), gauge_for(scene, bed=None)
+    px = jnp.asarray(x)  # one particle under each station
+    level, depth = (g.level(px, px, jnp.ones_like(px)) for g in (gauge, flat))
+    np.testing.assert_allclose(np.asarray(level - depth), want, rtol=0, atol=1e-15)
+    assert float(jnp.min(depth)) > 0
+    assert scene_bed(jisph.load_case("spheric_test5", **{"resolution.dr": 0.02}).build()) is None
+    assert scene_bed(jisph.column_collapse(a=0.05, dr=0.01)) is None
+    with pytest.raises(ValueError, match="bed = 'datum'"):
+        gauge_for(scene, bed="datum")
