@@ -35,9 +35,14 @@ SCENES = [("ozmen_cagatay_2014", {}), ("martin_moyce_1952", {}), ("spheric_test5
 _RUN = """
 import sys, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
+# the tree's own jisph and case files: not this venv's editable install (its finder maps
+# jisph.cases to this checkout's cases/, whose keys an old tree may not know)
+sys.meta_path = [f for f in sys.meta_path if "editable" not in getattr(f, "__module__", "")]
 import jisph
 out, steps = sys.argv[1], int(sys.argv[2])
 res = {"module": jisph.__file__}
+from jisph import _data
+assert str(_data.CASES_DIR).startswith(sys.argv[3]), (_data.CASES_DIR, sys.argv[3])
 for case, kw in %r:
     scene = jisph.load_case(case, **kw).build()
     if hasattr(jisph.Simulation, "from_scene"):
@@ -53,7 +58,7 @@ scene = jisph.load_case("spheric_test5", dr=0.0095).build()
 t = np.array([0.03, 0.04, 0.05, 0.03, 0.04, 0.05])
 x = np.array([0.3, 0.3, 0.3, 0.5, 0.5, 0.5])
 obj = jisph.Objective(scene, (t, x, np.full(6, 0.1)), parameters=("beta", "mu"))
-loss, grad, _, _ = obj.evaluate({"beta": 0.6, "mu": 2e-3})
+loss, grad, _, _ = obj.evaluate({"beta": 0.9, "mu": 2e-3})
 res["gradient/loss"] = np.asarray(float(loss))
 res["gradient/grad"] = np.asarray([float(grad["beta"]), float(grad["mu"])])
 np.savez(out, **res)
@@ -62,8 +67,10 @@ np.savez(out, **res)
 
 def run_tree(tree: pathlib.Path, steps: int, out: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree))
-    subprocess.run([sys.executable, "-c", _RUN, out, str(steps)], env=env, check=True,
-                   cwd=tempfile.gettempdir(), stderr=subprocess.DEVNULL)
+    p = subprocess.run([sys.executable, "-c", _RUN, out, str(steps), str(tree)], env=env,
+                       cwd=tempfile.gettempdir(), stderr=subprocess.PIPE, text=True)
+    if p.returncode != 0:
+        raise SystemExit(f"{tree}: the run failed:\n{p.stderr[-3000:]}")
     return dict(np.load(out))
 
 
