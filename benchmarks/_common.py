@@ -1,11 +1,36 @@
-"""Helpers shared by the benchmarks: the machine's CPU model, a tree's commit and repeated
-timings."""
+"""Helpers shared by the benchmarks: the machine's CPU model, a tree's commit, repeated
+timings, and running another tree's jisph with its own case files."""
 
 from __future__ import annotations
 
+import os
 import pathlib
 import subprocess
+import sys
 import time
+
+# This venv's editable install maps the package data `jisph.cases` to this checkout's cases/
+# (its import finder is on sys.meta_path): another tree run with PYTHONPATH would import its
+# own jisph but read this checkout's case files, whose keys an old tree may not know. The
+# prelude drops that finder, so the tree's jisph finds its own cases/ (`_data._cases_dir`).
+OWN_TREE = ('import sys; sys.meta_path = [f for f in sys.meta_path '
+            'if "editable" not in getattr(f, "__module__", "")]\n')
+
+
+def tree_env(tree: pathlib.Path) -> dict:
+    """The environment that imports `tree`'s jisph first."""
+    return dict(os.environ, PYTHONPATH=str(tree))
+
+
+def tree_code(code: str) -> list:
+    """argv of ``python -c code`` with the OWN_TREE prelude (use with `tree_env`)."""
+    return [sys.executable, "-c", OWN_TREE + code]
+
+
+def tree_module(module: str, *args: str) -> list:
+    """argv of ``python -m module args`` with the OWN_TREE prelude (use with `tree_env`)."""
+    return tree_code(f"import runpy; sys.argv = {[module, *args]!r}\n"
+                     f"runpy.run_module({module!r}, run_name='__main__', alter_sys=True)")
 
 
 def cpu_model() -> str:

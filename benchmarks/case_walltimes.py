@@ -20,10 +20,9 @@ import os
 import pathlib
 import platform
 import subprocess
-import sys
 import time
 
-from ._common import commit_of
+from ._common import commit_of, tree_code, tree_env
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "case_walltimes.json"
@@ -61,8 +60,7 @@ print("ROW " + json.dumps(dict(steps=int(sim.steps - s0), wall=wall, t=float(t_e
 
 
 def run_one(tree: pathlib.Path, case: str, t_end: float) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    p = subprocess.run([sys.executable, "-c", WORKER, case, str(t_end)], cwd=tree, env=env,
+    p = subprocess.run(tree_code(WORKER) + [case, str(t_end)], cwd=tree, env=tree_env(tree),
                        capture_output=True, text=True)
     rows = [x for x in p.stdout.splitlines() if x.startswith("ROW ")]
     if p.returncode or not rows:

@@ -6,9 +6,9 @@
 Each round runs ``python -m jisph run ozmen_cagatay_2014 --out DIR --quiet`` (the README's
 command: the hump case at its default resolution to its t_end, with frames, plots and the
 comparison with data) in the old tree and then in this one, each in its own process
-(``PYTHONPATH`` = the tree, this venv's python), and times the whole command: start-up,
-compilation, the run, the outputs. The validation figures are read from each run's
-``run.json``. Writes benchmarks/results/main_job.json.
+(``PYTHONPATH`` = the tree, this venv's python, the tree's own case files: `_common.OWN_TREE`),
+and times the whole command: start-up, compilation, the run, the outputs. The validation
+figures are read from each run's ``run.json``. Writes benchmarks/results/main_job.json.
 """
 
 from __future__ import annotations
@@ -20,11 +20,10 @@ import pathlib
 import platform
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 
-from ._common import commit_of, cpu_model
+from ._common import commit_of, cpu_model, tree_env, tree_module
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "main_job.json"
@@ -32,10 +31,9 @@ CASE = "ozmen_cagatay_2014"
 
 
 def run_once(tree: pathlib.Path, out: pathlib.Path) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "jisph", "run", CASE, "--out", str(out),
-                        "--quiet"], cwd=tree, env=env, capture_output=True, text=True)
+    p = subprocess.run(tree_module("jisph", "run", CASE, "--out", str(out), "--quiet"),
+                       cwd=tree, env=tree_env(tree), capture_output=True, text=True)
     wall = time.perf_counter() - t0
     row = dict(tree=str(tree), commit=commit_of(tree), rc=p.returncode, wall_s=round(wall, 1))
     if p.returncode != 0:

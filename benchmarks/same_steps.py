@@ -19,15 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import subprocess
-import sys
 import tempfile
 
 import numpy as np
 
-from ._common import commit_of
+from ._common import commit_of, tree_code, tree_env
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SCENES = [("ozmen_cagatay_2014", {}), ("martin_moyce_1952", {}), ("spheric_test5", {"dr": 0.0095})]
@@ -35,9 +33,6 @@ SCENES = [("ozmen_cagatay_2014", {}), ("martin_moyce_1952", {}), ("spheric_test5
 _RUN = """
 import sys, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
-# the tree's own jisph and case files: not this venv's editable install (its finder maps
-# jisph.cases to this checkout's cases/, whose keys an old tree may not know)
-sys.meta_path = [f for f in sys.meta_path if "editable" not in getattr(f, "__module__", "")]
 import jisph
 out, steps = sys.argv[1], int(sys.argv[2])
 res = {"module": jisph.__file__}
@@ -66,8 +61,7 @@ np.savez(out, **res)
 
 
 def run_tree(tree: pathlib.Path, steps: int, out: str) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    p = subprocess.run([sys.executable, "-c", _RUN, out, str(steps), str(tree)], env=env,
+    p = subprocess.run(tree_code(_RUN) + [out, str(steps), str(tree)], env=tree_env(tree),
                        cwd=tempfile.gettempdir(), stderr=subprocess.PIPE, text=True)
     if p.returncode != 0:
         raise SystemExit(f"{tree}: the run failed:\n{p.stderr[-3000:]}")
