@@ -218,6 +218,11 @@ def _validate(s: dict, path) -> None:
             "start and the end)")
     if s["run"]["chunk_steps"] < 1:
         bad("run.chunk_steps", s["run"]["chunk_steps"], "an integer >= 1")
+    cf = s["physics"].get("friction_coefficient", 0.0)
+    if isinstance(cf, (int, float)) and not isinstance(cf, bool) and cf > 0:
+        # a coefficient is only worth giving with its stage (D11); set here, so that the
+        # settings a run writes (run.json, case.json) say what the scene traces
+        s["solver"]["wall_friction"] = True
     g = s["geometry"]
     if not g["x_end"] > g["x_start"]:
         bad("geometry.x_end", g["x_end"], f"> geometry.x_start = {g['x_start']}")

@@ -336,9 +336,7 @@ def channel_scene(case) -> Scene:
                          x_range=None if g["closed_end"] else (-np.inf, g["x_end"]))
     else:
         geom = geo.build([bed], fluid, dr)
-    solver = dict(case["solver"])
-    if float(case["physics"].get("friction_coefficient", 0.0)) > 0:
-        solver["wall_friction"] = True  # a coefficient is only worth giving with its stage
+    solver = dict(case["solver"])  # wall_friction already on where C_f > 0 (`_cases`)
     stages = dict(case["scheme"])
     try:
         solver["scheme"] = get_scheme(stages.pop("name"), **stages)

@@ -408,3 +408,12 @@ def test_spray_over_an_open_top_is_removed_counted_and_warned_about():
     with pytest.raises(SimulationError) as err:
         sim.advance(t_end)
     assert err.value.code & Code.LEFT_DOMAIN
+
+
+def test_a_friction_coefficient_turns_its_stage_on_in_the_settings():
+    """physics.friction_coefficient > 0 traces the wall friction (D11), and the case's settings
+    (which run.json and case.json write) say so; 0 leaves it off."""
+    on = load_case("cadam_bump", **{"physics.friction_coefficient": 4.28e-3, "resolution.dr": 0.1})
+    assert on["solver"]["wall_friction"] is True
+    assert on.build().config.wall_friction
+    assert load_case("cadam_bump")["solver"]["wall_friction"] is False
