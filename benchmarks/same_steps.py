@@ -36,8 +36,8 @@ jax.config.update("jax_enable_x64", True)
 import jisph
 out, steps = sys.argv[1], int(sys.argv[2])
 res = {"module": jisph.__file__}
-from jisph import _data
-assert str(_data.CASES_DIR).startswith(sys.argv[3]), (_data.CASES_DIR, sys.argv[3])
+from jisph import _cases  # CASES_DIR: its own since 6b17499, from _data since fd97424
+assert str(_cases.CASES_DIR).startswith(sys.argv[3]), (_cases.CASES_DIR, sys.argv[3])
 for case, kw in %r:
     scene = jisph.load_case(case, **kw).build()
     if hasattr(jisph.Simulation, "from_scene"):

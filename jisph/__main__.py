@@ -193,8 +193,6 @@ def _calibrate(args):
         held = holdout_mask(args.holdout or [], data["t"], data["x"])
         weights = (~held).astype(float) if held.any() else None
         kw = {} if args.dt_max is None else dict(dt_max=args.dt_max)
-        # the rollouts' gauges read levels above each scene's own bed (`_rollout.scene_bed`),
-        # as `case_data_points` reads the data
         if args.optimizer not in ("gauss-newton", "adam"):
             raise ValueError(f"--optimizer {args.optimizer!r}; allowed: gauss-newton, adam")
         if not args.steps >= 1:

@@ -221,7 +221,9 @@ def _validate(s: dict, path) -> None:
     cf = s["physics"].get("friction_coefficient", 0.0)
     if isinstance(cf, (int, float)) and not isinstance(cf, bool) and cf > 0:
         # a coefficient is only worth giving with its stage (D11); set here, so that the
-        # settings a run writes (run.json, case.json) say what the scene traces
+        # settings a run writes (run.json, case.json) say what the scene traces. It stays on
+        # through a later `Case.replace` to C_f = 0 (the stage then adds nothing, and C_f
+        # stays calibratable)
         s["solver"]["wall_friction"] = True
     g = s["geometry"]
     if not g["x_end"] > g["x_start"]:

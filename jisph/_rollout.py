@@ -176,10 +176,7 @@ def gauge_for(scene, width=2.0, bed="scene", x_range=None) -> LevelGauge:
     (the tank's walls), unless `x_range` is given. `bed`: "scene" (default) the scene's own bed
     (`scene_bed`: levels above the datum, as a case's data are), None a flat bed at y = 0 (the
     gauge reads depths), or a traceable ``bed(x)``."""
-    if isinstance(bed, str):
-        if bed != "scene":
-            raise ValueError(f"bed = {bed!r}: allowed 'scene' (the scene's own bed), None (a "
-                             "flat bed at y = 0) or a traceable callable bed(x)")
+    if isinstance(bed, str) and bed == "scene":
         bed = scene_bed(scene)
     elif bed is not None and not callable(bed):
         raise ValueError(f"bed = {bed!r}: allowed 'scene' (the scene's own bed), None (a flat "

@@ -299,7 +299,6 @@ def test_spheric_test5_calibration(tmp_path):
     assert s["misfit_held_out_m"]["after"] <= s["misfit_held_out_m"]["before"]
 
 
-
 def test_rollouts_read_levels_above_the_scenes_own_bed():
     """A calibration's levels are above the datum like its data (`case_data_points` adds the
     bed to "depth" data): a rollout's gauge carries its scene's bed by default
