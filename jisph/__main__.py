@@ -197,13 +197,16 @@ def _calibrate(args):
             raise ValueError(f"--optimizer {args.optimizer!r}; allowed: gauss-newton, adam")
         if not args.steps >= 1:
             raise ValueError(f"--steps {args.steps}: allowed an integer >= 1")
+        if args.secant_scheme is not None and args.secant is None:
+            raise ValueError(f"--secant-scheme {args.secant_scheme} needs --secant STEP (the "
+                             "secant's step in θ, e.g. 0.5)")
         out = pathlib.Path(args.out)
         check_output_dir(out, force=args.force)
         # several cases: one joint objective through the batched rollout (`_rollout.BatchRollout`)
         obj = Objective(scenes if len(scenes) > 1 else scene,
                         datas if len(scenes) > 1 else data, scene.params, names,
                         checkpoint=args.checkpoint, weights=weights, rollout_kwargs=kw,
-                        secant_step=args.secant)
+                        secant_step=args.secant, secant=args.secant_scheme or "forward")
     except (CaseError, ValueError, FileExistsError) as e:
         _fail(str(e))
 
@@ -222,7 +225,8 @@ def _calibrate(args):
                                      points=int(len(d["t"]))) for c, d in zip(cases, datas)],
                    parameters=names, optimizer=args.optimizer, start=start,
                    jacobian=("forward mode" if args.secant is None
-                             else f"secant over {args.secant:g} in theta"),
+                             else f"{args.secant_scheme or 'forward'} secant over "
+                                  f"{args.secant:g} in theta"),
                    calibrated=res.values, misfit_before_m=res.misfit_before,
                    misfit_after_m=res.misfit_after, evaluations=res.evaluations,
                    rollout_steps=res.n_steps, points=int(len(data["t"])),
@@ -388,6 +392,9 @@ def main(argv=None):
                     help="Gauss-Newton's Jacobian as a secant over STEP in the unconstrained "
                          "parameter (0.5: a 65 %% change of a positive one) instead of forward "
                          "mode; for long rollouts whose tangents grow (docs/decisions.md D16)")
+    ca.add_argument("--secant-scheme", choices=("forward", "central"),
+                    help="forward: (r(θ+h) − r(θ))/h, one rollout per parameter; central: "
+                         "(r(θ+h) − r(θ−h))/2h, two, for losses rough below the step (D16)")
     ca.add_argument("--dr", type=float)
     ca.add_argument("--t-end", type=float)
     ca.add_argument("--dtype")

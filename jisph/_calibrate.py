@@ -69,6 +69,7 @@ from ._scenes import bed_elevation, bed_polyline
 from ._data import read_csv
 from ._validate import data_points, relative_error
 
+SECANTS = ("forward", "central")  # Gauss-Newton's secant Jacobians (D16)
 DEFAULT_BOUNDS = {"beta": (0.5, 0.99), "mu": (0.0, math.inf), "gate_speed": (0.0, math.inf),
                   "friction_coefficient": (0.0, math.inf)}
 
@@ -181,13 +182,16 @@ class Objective:
     def __init__(self, scene_or_case, data, params0: Optional[Params] = None,
                  parameters: Sequence[str] = ("beta", "mu"), bounds: Optional[dict] = None,
                  checkpoint: str = "sqrt", weights=None, rollout_kwargs: Optional[dict] = None,
-                 secant_step: Optional[float] = None):
+                 secant_step: Optional[float] = None, secant: str = "forward"):
         if secant_step is not None and not (isinstance(secant_step, (int, float))
                                             and not isinstance(secant_step, bool)
                                             and math.isfinite(secant_step) and secant_step > 0):
             raise ValueError(f"secant_step = {secant_step!r}: allowed None (forward-mode "
                              "tangents) or a step in θ > 0 (e.g. 0.5)")
+        if secant not in SECANTS:
+            raise ValueError(f"secant = {secant!r}: allowed {', '.join(SECANTS)}")
         self.secant_step = None if secant_step is None else float(secant_step)
+        self.secant = secant
         multi = isinstance(scene_or_case, (list, tuple)) or hasattr(scene_or_case, "scenes")
         if multi:  # several experiments: one BatchRollout (`_rollout.BatchRollout`)
 
@@ -329,21 +333,32 @@ class Objective:
         return float(np.sum(r * r)), r, np.asarray(lv), info
 
     def secant_jacobian(self, theta: dict, r, what: str = "objective",
-                        step: Optional[float] = None) -> dict:
-        """``{name: (r(θ + h e_n) − r(θ)) / h}``: one forward rollout per parameter, h =
-        `step` (default `secant_step`) in θ (for a parameter bounded below, θ = ln(v − lo): h
-        = 0.5 is a 65 % change). The slope of the residuals over h, not at a point: in long
-        rollouts whose tangents grow with the steps (an impact, a bore) it is the trend a
-        step of that size sees (D16)."""
+                        step: Optional[float] = None, scheme: Optional[str] = None) -> dict:
+        """The residuals' slope over a step h = `step` (default `secant_step`) in θ (for a
+        parameter bounded below, θ = ln(v − lo): h = 0.5 is a 65 % change), per parameter:
+        ``(r(θ + h e_n) − r(θ)) / h`` (`scheme` "forward", one rollout per parameter) or
+        ``(r(θ + h e_n) − r(θ − h e_n)) / 2h`` ("central", two). The slope over h, not at a
+        point: in long rollouts whose tangents grow with the steps (an impact, a bore), or
+        where the loss is rough on a scale below h (β's classification switches), it is the
+        trend a step of that size sees; the central one sees it on both sides of θ (D16)."""
         h = self.secant_step if step is None else float(step)
+        scheme = self.secant if scheme is None else scheme
         if h is None:
             raise ValueError("secant_jacobian needs a step (Objective(secant_step=...))")
+        if scheme not in SECANTS:
+            raise ValueError(f"secant scheme {scheme!r}: allowed {', '.join(SECANTS)}")
         jac = {}
         for n in self.parameters:
-            shifted = dict(theta)
-            shifted[n] = theta[n] + h
-            _, r_n, _, _ = self.residuals(shifted, f"{what}, secant in {n}")
-            jac[n] = (r_n - np.asarray(r)) / h
+            up = dict(theta)
+            up[n] = theta[n] + h
+            _, r_up, _, _ = self.residuals(up, f"{what}, secant in {n}")
+            if scheme == "forward":
+                jac[n] = (r_up - np.asarray(r)) / h
+                continue
+            down = dict(theta)
+            down[n] = theta[n] - h
+            _, r_down, _, _ = self.residuals(down, f"{what}, secant in {n}")
+            jac[n] = (r_up - r_down) / (2.0 * h)
         return jac
 
     def identifiability(self, result: CalibrationResult) -> dict:
@@ -426,7 +441,7 @@ class Objective:
         """Levenberg-Marquardt on the residuals with forward-mode Jacobians (or secants).
 
         Each evaluation is one forward run with P tangents; with `secant_step` one forward
-        run, and P more where the step is accepted (and at the start). A trial step
+        run, and P (central: 2P) more where the step is accepted (and at the start). A trial step
         δ = −(JᵀJ + λ diag JᵀJ)⁻¹ Jᵀr (|δ| capped at a trust radius in θ, at most
         `max_step`) is accepted if it lowers the loss (λ /= 3, the radius doubles up to
         `max_step`), else rejected (λ *= 4, the radius halves to below the step just tried:
@@ -538,8 +553,8 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
               parameters: Sequence[str] = ("beta", "mu"), optimizer=None, steps: int = 40,
               bounds: Optional[dict] = None, checkpoint: str = "sqrt", weights=None,
               progress: bool | Callable = True, rollout_kwargs: Optional[dict] = None,
-              learning_rate: float = 0.1, secant_step: Optional[float] = None
-              ) -> CalibrationResult:
+              learning_rate: float = 0.1, secant_step: Optional[float] = None,
+              secant: str = "forward") -> CalibrationResult:
     """Calibrate `parameters` of `Params` by gradient against measured levels.
 
     Args:
@@ -565,15 +580,18 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
         ``progress(iteration, loss, values, grads)``.
       rollout_kwargs: passed to `Rollout` (dt_max, capacity_factor, level_width, bed, ...).
       secant_step: None (default): Gauss-Newton's Jacobian by forward mode; a step h in θ:
-        the secant (r(θ + h e_n) − r(θ)) / h, for long rollouts whose tangents grow with the
-        steps (decisions.md D16).
+        the secant over h, for long rollouts whose tangents grow with the steps and losses
+        rough on a scale below h (decisions.md D16).
+      secant: "forward" (default), (r(θ + h e_n) − r(θ)) / h, one rollout per parameter; or
+        "central", (r(θ + h e_n) − r(θ − h e_n)) / 2h, two (the twin experiment's three
+        starts converge with it, D16).
 
     Returns a `CalibrationResult` holding the evaluated iterate with the lowest loss. The
     loss is the mean squared level misfit (m²) at the data points, the misfit its root (m);
     a rollout that overflows a table or fails raises `RolloutError`.
     """
     obj = Objective(scene_or_case, data, params0, parameters, bounds, checkpoint, weights,
-                    rollout_kwargs, secant_step)
+                    rollout_kwargs, secant_step, secant)
     return obj.calibrate(optimizer, steps, progress, learning_rate)
 
 

@@ -155,6 +155,16 @@ def test_secant_jacobian_tends_to_the_tangents_and_gauss_newton_descends_with_it
             errs.append(np.linalg.norm(sec - jac[name]) / np.linalg.norm(jac[name]))
         print(name, errs)
         assert errs[1] < 1e-3, (name, errs)
+    # the central secant's error is O(h²), the one-sided one's O(h): measured at h = 1e-5 in
+    # μ 1.0e-8 against 5.0e-6 (at 1e-4 both straddle a switch: 2.7e-3 and 5.4e-3)
+    fwd, cen = (np.linalg.norm(obj.secant_jacobian(theta, r_r, step=1e-5, scheme=s)["mu"]
+                               - jac["mu"]) / np.linalg.norm(jac["mu"])
+                for s in ("forward", "central"))
+    print("mu at h = 1e-5: forward", fwd, "central", cen)
+    assert cen < 0.1 * fwd, (fwd, cen)
+    with pytest.raises(ValueError, match="secant = 'backward'"):
+        C.Objective(twin["scene"], (np.zeros(1), np.zeros(1), np.zeros(1)), parameters=("mu",),
+                    secant_step=0.5, secant="backward")
     with pytest.raises(ValueError, match="secant_step = -1"):
         C.Objective(twin["scene"], (np.zeros(1), np.zeros(1), np.zeros(1)), parameters=("mu",),
                     secant_step=-1)

@@ -290,6 +290,7 @@ def test_calibrate_several_cases_jointly(calibrated, tmp_path):
     (["martin_moyce_1952"], "has no measured levels to calibrate against"),
     (["spheric_test5", "--fit", "beta,nu"], "unknown parameter 'nu'"),
     (["spheric_test5", "--optimizer", "sgd"], "--optimizer 'sgd'; allowed"),
+    (["spheric_test5", "--secant-scheme", "central"], "--secant-scheme central needs --secant"),
 ])
 def test_calibrate_bad_input_exits_2(tmp_path, args, message):
     out = tmp_path / "o"
