@@ -9,6 +9,8 @@ Two tables, both of fixed capacity:
    table ``pairs[N, K2]`` (`prune`), so the PPE mat-vec — the bulk of the work — touches only
    real pairs.
 
+The list is rebuilt by `rebuild`, on jax-md's cell list with one compaction of our own (jax-md
+computes every candidate's distance twice); the table equals jax-md's slot for slot (D18).
 Overflow of either table (or of a jax-md cell) sets a bit in the step's result code. The host
 then grows the capacity by `GROWTH` from the chunk's start state and reruns the chunk: a result
 is never computed from an overflowed table. jax-md sizes cells from the initial occupancy times
@@ -149,14 +151,75 @@ def allocate(spec: NeighborSpec, position, min_capacity: int = 0, min_cell_capac
     # the candidates (9 cells x capacity in 2D) must hold the list's slots
     cap = max(int(math.ceil(cells * spec.cell_capacity_factor)), min_cell_capacity,
               -(-nbrs.idx.shape[1] // 9))
-    nbrs = dataclasses.replace(nbrs, cell_list_capacity=cap)
-    return nbrs
+    return dataclasses.replace(nbrs, cell_list_capacity=cap, update_fn=Update(spec))
 
 
 def update(spec: NeighborSpec, nbrs, position):
-    """Traced update; rebuilds only when a particle moved more than half the skin."""
+    """Traced update; rebuilds only when a particle moved more than half the skin (the list's
+    `update_fn`: `Update` from `allocate`, or an ensemble's synchronised wrapper of it)."""
     with jax.numpy_dtype_promotion("standard"):  # jax-md is not strict-clean (see _partition)
         return nbrs.update(spec.shifted(position))
+
+
+@dataclasses.dataclass(frozen=True)
+class Update:
+    """A list's update function (jax-md's `update_fn` slot): jax-md's rule, rebuild when a
+    particle has moved more than half the skin since the last rebuild, with `rebuild`. Equal
+    for equal specs, so lists allocated apart keep one compiled program."""
+
+    spec: NeighborSpec
+
+    def __call__(self, x, nbrs, **kwargs):
+        moved = jnp.sum((x - nbrs.reference_position) ** 2, axis=-1)
+        return jax.lax.cond(jnp.any(moved > (0.5 * self.spec.skin) ** 2),
+                            lambda: rebuild(self.spec, nbrs, x), lambda: nbrs)
+
+
+def rebuild(spec: NeighborSpec, nbrs, x):
+    """The list of `nbrs` rebuilt at the shifted positions `x` (traced), equal to jax-md's.
+
+    jax-md builds the cell list, gathers the 3² cells' particles and their distances into a
+    candidate table ``[N, 9·cell capacity]`` (180 per particle in our scenes, for about 55
+    slots), keeps those inside the cutoff, then prunes that table again: it gathers the
+    candidates' positions a second time, recomputes every distance and compacts by a scatter.
+    Here the distances of the first pass are kept and compacted directly, in the same order,
+    so the table equals jax-md's slot for slot (tests/test_neighbors.py); measured at mid-run
+    with the skin 0.9 dr, the rebuild of Martin & Moyce (a/dr = 20, 2006 particles) and of the
+    4.9k column: 12.1 → about 6.7 ms and 43.4 → about 17.4 ms (D18). Overflow of a cell or of
+    the list's slots sets jax-md's error bits, as its own update does."""
+    partition, _ = _partition()
+    pec = partition.PartitionErrorCode
+    n = x.shape[0]
+    cap = nbrs.cell_list_capacity
+    k = nbrs.max_occupancy
+    with jax.numpy_dtype_promotion("standard"):  # jax-md's cell list is not strict-clean
+        cl = nbrs.cell_list_fn.update(x, cap)
+    buf = cl.id_buffer.shape[:2]  # (cells along y, cells along x)
+    shifts = jnp.asarray([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)], jnp.int32)
+    cell = jnp.mod(cl.particle_cell_id[:, None, :].astype(jnp.int32) + shifts[None],
+                   jnp.asarray(buf[::-1], jnp.int32))
+    cell = (cell[..., 0] + cell[..., 1] * buf[1]).reshape(-1)
+    # (the gathers as measured fastest on the CPU: ids converted before the take, 0.22 against
+    # 1.32 ms after it; positions by component from the particles', which the cells' buffer
+    # copies, 0.32 against 3.73 ms for the [N, 180, 2] buffer; 2006 particles, D18)
+    ids = jnp.take(cl.id_buffer.reshape(-1, cap).astype(jnp.int32), cell, axis=0)
+    ids = ids.reshape(n, 9 * cap)
+    far = jnp.full((1,), jnp.inf, x.dtype)  # an empty slot (id n) is at infinity
+    d2 = 0.0
+    for c in range(x.shape[1]):
+        d = x[:, c:c + 1] - jnp.concatenate([x[:, c], far])[ids]
+        d2 = d2 + d * d
+    cutoff = spec.r_cutoff + spec.skin  # jax-md's list radius: the cutoff plus the skin
+    keep = (d2 < cutoff ** 2) & (ids < n) & (ids != jnp.arange(n, dtype=jnp.int32)[:, None])
+    slot = _cumsum_rows(keep)
+    count = slot[:, -1]
+    slot = jnp.where(keep, slot - 1, k)
+    idx = jnp.full((n, k + 1), n, jnp.int32)
+    idx = idx.at[jnp.arange(n)[:, None], slot].set(ids, mode="drop")[:, :k]
+    err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
+    err = err.update(pec.NEIGHBOR_LIST_OVERFLOW, jnp.max(count) > k)
+    return dataclasses.replace(nbrs, idx=idx.astype(nbrs.idx.dtype), reference_position=x,
+                               error=err)
 
 
 def error_bits(nbrs):
@@ -179,6 +242,20 @@ def grown(spec: NeighborSpec, nbrs, position, code: int):
     return allocate(spec, position, min_capacity=min_k, min_cell_capacity=min_c)
 
 
+def _cumsum_rows(keep):
+    """``cumsum(keep, axis=1)`` in int32 as a scan over the columns: XLA lowers jnp.cumsum to
+    a reduce_window whose cost grows with the row length squared; the scan was 2.0x faster
+    over the rebuild's 180 candidates (4859 rows: 1.93 against 3.97 ms) and 1.3x over the
+    prune's 55 slots (CPU, D18). Integer sums: the same result exactly."""
+    def column(total, col):
+        total = total + col
+        return total, total
+
+    _, out = jax.lax.scan(column, jnp.zeros(keep.shape[0], jnp.int32),
+                          keep.T.astype(jnp.int32))
+    return out.T
+
+
 def prune(idx, position, include, radius, capacity: int, start: int = 0, neighbour=None):
     """Pack the pairs closer than `radius` into a table of `capacity` slots per particle.
 
@@ -199,13 +276,18 @@ def prune(idx, position, include, radius, capacity: int, start: int = 0, neighbo
     r, k = idx.shape
     n = position.shape[0]
     j = jnp.minimum(idx, n - 1)
-    d = position[start: start + r, None, :] - position[j]
-    d2 = jnp.sum(d * d, axis=-1)
+    # by component: 0.26 against 0.94-1.05 ms for [N, K, 2] differences summed over the last
+    # axis (2006 x 55, CPU); only which pairs sit within an ulp of the radius may differ, where
+    # W and ∇W vanish (D18)
+    d2 = 0.0
+    for c in range(position.shape[1]):
+        d = position[start: start + r, c:c + 1] - position[:, c][j]
+        d2 = d2 + d * d
     keep = (idx < n) & (d2 < radius * radius) & include[start: start + r, None] & include[j]
     if neighbour is not None:
         keep = keep & neighbour[j]
-    slot = jnp.cumsum(keep, axis=1) - 1
-    count = jnp.sum(keep, axis=1)
+    slot = _cumsum_rows(keep) - 1
+    count = slot[:, -1] + 1
     slot = jnp.where(keep & (slot < capacity), slot, capacity)
     rows = jnp.broadcast_to(jnp.arange(r)[:, None], (r, k))
     out = jnp.full((r, capacity + 1), n, dtype=idx.dtype)

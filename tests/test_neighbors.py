@@ -131,6 +131,42 @@ def test_rebuilds_are_recorded_where_the_skin_is_crossed():
             ref = refs[k + 1]
 
 
+def test_rebuild_equals_jax_mds_own_update_slot_for_slot():
+    """`nb.update` rebuilds with one pass of its own over jax-md's cell list (D18): the table,
+    reference positions and error bits equal jax-md's `NeighborList.update` exactly, after a
+    flow has moved the particles (a rebuild), without a move (no rebuild), and where the
+    particles are squeezed together so that both the list's slots and the cells overflow."""
+    import jax
+
+    sim = Simulation.from_scene(_collapse(), chunk_steps=16)
+    sim.advance(0.04)
+    spec, nbrs, x = sim.spec, sim.nbrs, sim.state.position
+
+    fns = spec.fns()  # jax-md's own functions (the list's update_fn is ours, nb.Update)
+    assert isinstance(nbrs.update_fn, nb.Update)
+
+    def jax_md(nl, p):
+        with jax.numpy_dtype_promotion("standard"):
+            return fns.update(spec.shifted(p), nl)
+
+    ours, theirs = jax.jit(lambda nl, p: nb.update(spec, nl, p)), jax.jit(jax_md)
+    base = theirs(nbrs, x)
+    origin = jnp.asarray(spec.origin)
+    squeezed = origin + 0.5 * (x - origin) + 0.01  # twice the density: 4x the neighbours
+    for p, rebuilt in ((x, False), (x.at[:, 0].add(0.6 * spec.skin), True),
+                       (x.at[3, 1].add(0.51 * spec.skin), True), (squeezed, True)):
+        a, b = ours(base, p), theirs(base, p)
+        kept = np.array_equal(np.asarray(b.reference_position),
+                              np.asarray(base.reference_position))
+        assert kept == (not rebuilt)
+        np.testing.assert_array_equal(np.asarray(a.idx), np.asarray(b.idx))
+        np.testing.assert_array_equal(np.asarray(a.reference_position),
+                                      np.asarray(b.reference_position))
+        assert int(a.error.code) == int(b.error.code)
+    assert int(nb.error_bits(ours(base, squeezed))) == int(jisph.Code.NEIGHBOR_OVERFLOW
+                                                          | jisph.Code.CELL_OVERFLOW)
+
+
 def test_jax_md_loads_without_its_package_init_and_a_later_import_is_complete():
     """`_partition` loads jax-md's partition and space without the package __init__ (which
     imports every module, ~10 s per process); afterwards `import jax_md` is the full package

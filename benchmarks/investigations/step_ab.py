@@ -1,0 +1,83 @@
+"""Wall time per step of three flows, this tree against another, run alternately (D18).
+
+Martin & Moyce (a/dr = 20, to 0.15 s), the hump case at its default dr (to 1.5 s) and the
+4.9k-particle dam break of `step_costs` (to 0.3 s), skin 0.9 dr, float64; each run in its own
+process after a first tenth of its time that compiles, trees taken in turn for `--rounds`
+rounds, so that the machine's drift falls on both alike. Also checks that both trees end at the
+same positions (their sum to the last digit).
+
+    git worktree add -f --detach /tmp/old COMMIT
+    python -m benchmarks.investigations.step_ab --old /tmp/old [--rounds 2] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import subprocess
+
+from .._common import commit_of, tree_code, tree_env
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+OUT = ROOT / "benchmarks" / "results" / "step_ab.json"
+
+_RUN = """
+import sys, json, jax
+jax.config.update("jax_enable_x64", True)
+import jisph
+a = 0.05715
+which = sys.argv[1]
+if which == "martin_moyce_a20":
+    sc = jisph.column_collapse(a=a, dr=a / 20, tank_length=15 * a, skin=0.9); t = 0.15
+elif which == "hump":
+    sc = jisph.load_case("ozmen_cagatay_2014", **{"solver.skin": 0.9}).build(); t = 1.5
+else:
+    from benchmarks.step_costs import scene_for
+    sc = scene_for(5000, skin=0.9)[0]; t = 0.3
+sim = jisph.Simulation.from_scene(sc, chunk_steps=64)
+sim.advance(0.1 * t)
+s0, w0 = sim.steps, sim.wall_time
+sim.advance(t)
+print(json.dumps(dict(steps=sim.steps - s0, step_ms=1e3 * (sim.wall_time - w0) / (sim.steps - s0),
+                      position_sum=repr(float(sim.state.position.sum())))))
+"""
+SCENES = ("martin_moyce_a20", "hump", "column_5k")
+
+
+def run(tree: pathlib.Path, scene: str) -> dict:
+    out = subprocess.run(tree_code(_RUN) + [scene], env=tree_env(tree), cwd=tree,
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--old", required=True, type=pathlib.Path)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--out", type=pathlib.Path, default=OUT)
+    args = ap.parse_args(argv)
+    trees = {"old": args.old.resolve(), "new": ROOT}
+    res = {s: {k: [] for k in trees} for s in SCENES}
+    for _ in range(args.rounds):
+        for s in SCENES:
+            for k, tree in trees.items():
+                r = run(tree, s)
+                res[s][k].append(r)
+                print(s, k, f"{r['step_ms']:.2f} ms/step", r["position_sum"], flush=True)
+    summary = {}
+    for s in SCENES:
+        old = [r["step_ms"] for r in res[s]["old"]]
+        new = [r["step_ms"] for r in res[s]["new"]]
+        summary[s] = dict(old_ms=old, new_ms=new, best_ratio_old_over_new=min(old) / min(new),
+                          same_positions=len({r["position_sum"] for k in trees
+                                              for r in res[s][k]}) == 1)
+        print(s, summary[s], flush=True)
+    args.out.write_text(json.dumps(dict(old=commit_of(trees["old"]), new=commit_of(ROOT),
+                                        rounds=args.rounds, runs=res, summary=summary),
+                                   indent=1))
+    print(f"-> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
