@@ -329,18 +329,18 @@ class MemberAxis:
 
 
 def synced_update(update_fn, skin: float):
-    """A jax-md Dense-list update whose "rebuild?" decision is shared by the members of a
-    vmap over axis `MEMBERS`.
+    """A list update (`_neighbors.Update`) whose "rebuild?" decision is shared by the members
+    of a vmap over axis `MEMBERS`.
 
-    jax-md decides per list with ``lax.cond(any(|x - x_ref|² > (skin/2)²), rebuild, keep)``.
-    Under ``vmap`` that predicate is batched, so the cond becomes a select that evaluates the
-    rebuild for every member at every step (measured: 65 ms against a 48 ms step for 5k
-    particles on the 2-core CPU; benchmarks/ensemble.py). Here the members first agree (a psum
-    over the member axis, unbatched) whether any of them needs a rebuild; only then is jax-md's
-    update called, with the reference positions pushed out of reach so that it rebuilds. A
-    member may therefore rebuild earlier than it would alone: its list is still exact (a list
-    rebuilt at the current positions), only the order of its neighbours, and so the last bits
-    of its sums, can differ from a single run.
+    The update decides per list with ``lax.cond(any(|x - x_ref|² > (skin/2)²), rebuild,
+    keep)``. Under ``vmap`` that predicate is batched, so the cond becomes a select that
+    evaluates the rebuild for every member at every step (measured: 65 ms against a 48 ms step
+    for 5k particles on the 2-core CPU; benchmarks/ensemble.py). Here the members first agree
+    (a psum over the member axis, unbatched) whether any of them needs a rebuild; only then
+    does every member rebuild (`_neighbors.rebuild`). A member may therefore rebuild earlier
+    than it would alone: its list is still exact (a list rebuilt at the current positions),
+    only the order of its neighbours, and so the last bits of its sums, can differ from a
+    single run.
     """
     threshold_sq = (0.5 * skin) ** 2
 
@@ -348,12 +348,8 @@ def synced_update(update_fn, skin: float):
         d2 = jnp.sum((position - nbrs.reference_position) ** 2, axis=-1)
         need = jnp.any(d2 > threshold_sq).astype(jnp.int32)
         need = jax.lax.psum(need, MEMBERS) > 0
-
-        def rebuild(nl):
-            far = dataclasses.replace(nl, reference_position=nl.reference_position + 1e30)
-            return update_fn(position, far, **kwargs)
-
-        return jax.lax.cond(need, rebuild, lambda nl: nl, nbrs)
+        return jax.lax.cond(need, lambda nl: nb.rebuild(update_fn.spec, nl, position),
+                            lambda nl: nl, nbrs)
 
     return update
 

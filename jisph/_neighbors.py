@@ -185,8 +185,8 @@ def rebuild(spec: NeighborSpec, nbrs, x):
     Here the distances of the first pass are kept and compacted directly, in the same order,
     so the table equals jax-md's slot for slot (tests/test_neighbors.py); measured at mid-run
     with the skin 0.9 dr, the rebuild of Martin & Moyce (a/dr = 20, 2006 particles) and of the
-    4.9k column: 12.1 → about 6.7 ms and 43.4 → about 17.4 ms (D18). Overflow of a cell or of
-    the list's slots sets jax-md's error bits, as its own update does."""
+    4.9k column: 9.4 → 3.5 ms and 36.4 → 11-13 ms against jax-md's (D18). Overflow of a cell
+    or of the list's slots sets jax-md's error bits, as its own update does."""
     partition, _ = _partition()
     pec = partition.PartitionErrorCode
     n = x.shape[0]

@@ -26,15 +26,9 @@ _RUN = """
 import sys, json, jax
 jax.config.update("jax_enable_x64", True)
 import jisph
-a = 0.05715
-which = sys.argv[1]
-if which == "martin_moyce_a20":
-    sc = jisph.column_collapse(a=a, dr=a / 20, tank_length=15 * a, skin=0.9); t = 0.15
-elif which == "hump":
-    sc = jisph.load_case("ozmen_cagatay_2014", **{"solver.skin": 0.9}).build(); t = 1.5
-else:
-    from benchmarks.step_costs import scene_for
-    sc = scene_for(5000, skin=0.9)[0]; t = 0.3
+from benchmarks.neighbour_share import SCENES  # the tree's own scenes of these names
+which, t = sys.argv[1], float(sys.argv[2])
+sc = SCENES[which](0.9)[0]
 sim = jisph.Simulation.from_scene(sc, chunk_steps=64)
 sim.advance(0.1 * t)
 s0, w0 = sim.steps, sim.wall_time
@@ -42,11 +36,14 @@ sim.advance(t)
 print(json.dumps(dict(steps=sim.steps - s0, step_ms=1e3 * (sim.wall_time - w0) / (sim.steps - s0),
                       position_sum=repr(float(sim.state.position.sum())))))
 """
-SCENES = ("martin_moyce_a20", "hump", "column_5k")
+# label: (`benchmarks.neighbour_share.SCENES` name, simulated time timed)
+SCENES = {"martin_moyce_a20": ("martin_moyce_a20", 0.15), "hump": ("hump_dr0.025", 1.5),
+          "column_5k": ("column_5k", 0.3)}
 
 
 def run(tree: pathlib.Path, scene: str) -> dict:
-    out = subprocess.run(tree_code(_RUN) + [scene], env=tree_env(tree), cwd=tree,
+    name, t_end = SCENES[scene]
+    out = subprocess.run(tree_code(_RUN) + [name, str(t_end)], env=tree_env(tree), cwd=tree,
                          capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
