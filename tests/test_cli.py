@@ -229,7 +229,7 @@ def test_plot_redraws_from_the_run_directory(tmp_path, uninterrupted):
     assert len(anim) == 1 and anim[0].stat().st_size > 10000
 
 
-CALIBRATE = ("--dr", "0.019", "--t-end", "0.16", "--steps", "2", "--quiet")
+CALIBRATE = ("--dr", "0.025", "--t-end", "0.16", "--steps", "2", "--quiet")
 
 
 @pytest.fixture(scope="module")

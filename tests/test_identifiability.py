@@ -212,7 +212,7 @@ def jisph(*args):
                           text=True, env=ENV, timeout=600)
 
 
-SMALL = ("spheric_test5", "--dr", "0.019", "--t-end", "0.16", "--quiet")
+SMALL = ("spheric_test5", "--dr", "0.025", "--t-end", "0.16", "--quiet")
 
 
 def test_calibrate_refuses_a_holdout_time_not_in_the_data(tmp_path):
