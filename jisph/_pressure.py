@@ -35,6 +35,10 @@ from jax import lax
 
 from ._operators import gather
 
+# From this many fluid rows the folded mat-vec's tables are stored slot-major (decisions.md D19):
+# 1.14x faster whole steps at 14.9k fluid rows, no gain at 2-3.7k
+SLOT_MAJOR_MIN_ROWS = 10_000
+
 
 def row_laplacian(a, idx, y, own):
     """Σ_j a_ij (y_i − y_j) on the rows of a pair table (`own` = y_i).
@@ -81,6 +85,7 @@ class PPESystem:
     fold_col: Optional[tuple] = None
     fold_w: Optional[tuple] = None
     fold_d: Optional[tuple] = None
+    slot_major: bool = False  # the folded tables stored [K, rows] (D19)
 
     def expand(self, q):
         """E q: dummies take the value of their wall particle."""
@@ -107,7 +112,8 @@ class PPESystem:
         x[c_rj] with e_r = (Σ_j a_rj + ext_r) s_{m(r)} and v_rj = a_rj s_{c_rj}, then Eᵀ adds
         each dummy's row to its wall particle's (a scatter over the solid rows only). A mat-vec
         is then gathers and sums over weights built once per step, with no copy E of the
-        iterate and no row sums of the weights."""
+        iterate and no row sums of the weights. From `SLOT_MAJOR_MIN_ROWS` fluid rows the
+        tables are stored [K, rows] (decisions.md D19)."""
         n, f = self.s.shape[0], self.idx.shape[0]
         starts = tuple(self.solid_start)
         if not self.solid_idx or starts[0] != f or sum(
@@ -127,8 +133,11 @@ class PPESystem:
             cols.append(c)
             ws.append(a * sp[c])
             es.append((jnp.sum(a, axis=1) + ext[rows]) * self.s[self.mirror[rows]])
-        return dataclasses.replace(self, fold_col=(col, *cols), fold_w=(w, *ws),
-                                   fold_d=(d, *es))
+        cols, ws = (col, *cols), (w, *ws)
+        if f >= SLOT_MAJOR_MIN_ROWS:  # stored [K, rows], summed slot by slot (D19)
+            cols, ws = tuple(c.T for c in cols), tuple(v.T for v in ws)
+        return dataclasses.replace(self, fold_col=cols, fold_w=ws, fold_d=(d, *es),
+                                   slot_major=f >= SLOT_MAJOR_MIN_ROWS)
 
     def matvec(self, x):
         if self.fold_col is not None:
@@ -144,11 +153,17 @@ class PPESystem:
         f = self.idx.shape[0]
         xp = jnp.concatenate([x, jnp.zeros((1,), x.dtype)])
 
-        def off(c, w):
-            return jnp.sum(w * xp.at[c].get(mode="promise_in_bounds"), axis=1)
+        def off(c, w):  # Σ_k w_ik x[c_ik] on each row i
+            if not self.slot_major:  # [rows, K]: one reduction along each row
+                return jnp.sum(w * xp.at[c].get(mode="promise_in_bounds"), axis=1)
+            acc = w[0] * xp.at[c[0]].get(mode="promise_in_bounds")  # [K, rows]: slot by slot
+            for k in range(1, c.shape[0]):
+                acc = acc + w[k] * xp.at[c[k]].get(mode="promise_in_bounds")
+            return acc
 
+        rows = 1 if self.slot_major else 0
         top = self.fold_d[0] * x[:f] - off(self.fold_col[0], self.fold_w[0])
-        low = [e * x[self.mirror[r0:r0 + c.shape[0]]] - off(c, w) for r0, c, w, e in zip(
+        low = [e * x[self.mirror[r0:r0 + c.shape[rows]]] - off(c, w) for r0, c, w, e in zip(
             self.solid_start, self.fold_col[1:], self.fold_w[1:], self.fold_d[1:])]
         low = jax.ops.segment_sum(jnp.concatenate(low), self.mirror[f:] - f,
                                   num_segments=x.shape[0] - f)
@@ -199,7 +214,7 @@ class PPESystem:
 jax.tree_util.register_dataclass(
     PPESystem, data_fields=["idx", "a", "s", "mirror", "agg", "solid_idx", "solid_a", "ext",
                             "fold_col", "fold_w", "fold_d"],
-    meta_fields=["n_agg", "solid_start"])
+    meta_fields=["n_agg", "solid_start", "slot_major"])
 
 
 def coarse_layout(n_particles: int, coarse_size: int, dr: float) -> tuple:

@@ -1,13 +1,14 @@
 """Wall time per step of three flows, this tree against another, run alternately (D18).
 
 Martin & Moyce (a/dr = 20, to 0.15 s), the hump case at its default dr (to 1.5 s) and the
-4.9k-particle dam break of `step_costs` (to 0.3 s), skin 0.9 dr, float64; each run in its own
-process after a first tenth of its time that compiles, trees taken in turn for `--rounds`
-rounds, so that the machine's drift falls on both alike. Also checks that both trees end at the
-same positions (their sum to the last digit).
+4.9k-particle dam break of `step_costs` (to 0.3 s; `--scenes column_20k`: its 17k one), skin
+0.9 dr, float64; each run in its own process after a first tenth of its time that compiles,
+trees taken in turn for `--rounds` rounds, so that the machine's drift falls on both alike.
+Also checks that both trees end at the same positions (their sum to the last digit).
 
     git worktree add -f --detach /tmp/old COMMIT
-    python -m benchmarks.investigations.step_ab --old /tmp/old [--rounds 2] [--out FILE]
+    python -m benchmarks.investigations.step_ab --old /tmp/old [--rounds 2] [--out FILE] \
+        [--scenes martin_moyce_a20 hump column_5k column_20k]   (the first three by default)
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ print(json.dumps(dict(steps=sim.steps - s0, step_ms=1e3 * (sim.wall_time - w0) /
 """
 # label: (`benchmarks.neighbour_share.SCENES` name, simulated time timed)
 SCENES = {"martin_moyce_a20": ("martin_moyce_a20", 0.15), "hump": ("hump_dr0.025", 1.5),
-          "column_5k": ("column_5k", 0.3)}
+          "column_5k": ("column_5k", 0.3), "column_20k": ("column_20k", 0.3)}
+DEFAULT_SCENES = ("martin_moyce_a20", "hump", "column_5k")
 
 
 def run(tree: pathlib.Path, scene: str) -> dict:
@@ -53,17 +55,19 @@ def main(argv=None):
     ap.add_argument("--old", required=True, type=pathlib.Path)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--out", type=pathlib.Path, default=OUT)
+    ap.add_argument("--scenes", nargs="+", choices=tuple(SCENES), default=DEFAULT_SCENES)
     args = ap.parse_args(argv)
+    scenes = args.scenes
     trees = {"old": args.old.resolve(), "new": ROOT}
-    res = {s: {k: [] for k in trees} for s in SCENES}
+    res = {s: {k: [] for k in trees} for s in scenes}
     for _ in range(args.rounds):
-        for s in SCENES:
+        for s in scenes:
             for k, tree in trees.items():
                 r = run(tree, s)
                 res[s][k].append(r)
                 print(s, k, f"{r['step_ms']:.2f} ms/step", r["position_sum"], flush=True)
     summary = {}
-    for s in SCENES:
+    for s in scenes:
         old = [r["step_ms"] for r in res[s]["old"]]
         new = [r["step_ms"] for r in res[s]["new"]]
         summary[s] = dict(old_ms=old, new_ms=new, best_ratio_old_over_new=min(old) / min(new),
