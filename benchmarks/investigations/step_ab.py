@@ -1,9 +1,10 @@
 """Wall time per step of three flows, this tree against another, run alternately (D18).
 
 Martin & Moyce (a/dr = 20, to 0.15 s), the hump case at its default dr (to 1.5 s) and the
-4.9k-particle dam break of `step_costs` (to 0.3 s; `--scenes column_20k`: its 17k one), skin
-0.9 dr, float64; each run in its own process after a first tenth of its time that compiles,
-trees taken in turn for `--rounds` rounds, so that the machine's drift falls on both alike.
+4.9k-particle dam break of `step_costs` (to 0.3 s; `--scenes column_20k`: its 17k one; `sill`:
+the sill case at its own dr, to 0.3 s), skin 0.9 dr, float64; each run in its own process
+after a first tenth of its time that compiles, trees taken in turn for `--rounds` rounds, so
+that the machine's drift falls on both alike.
 Also checks that both trees end at the same positions (their sum to the last digit).
 
     git worktree add -f --detach /tmp/old COMMIT
@@ -29,7 +30,8 @@ jax.config.update("jax_enable_x64", True)
 import jisph
 from benchmarks.neighbour_share import SCENES  # the tree's own scenes of these names
 which, t = sys.argv[1], float(sys.argv[2])
-sc = SCENES[which](0.9)[0]
+# "case:NAME": a case file at its own resolution and skin (the tree's own cases/)
+sc = jisph.load_case(which[5:]).build() if which.startswith("case:") else SCENES[which](0.9)[0]
 sim = jisph.Simulation.from_scene(sc, chunk_steps=64)
 sim.advance(0.1 * t)
 s0, w0 = sim.steps, sim.wall_time
@@ -39,7 +41,8 @@ print(json.dumps(dict(steps=sim.steps - s0, step_ms=1e3 * (sim.wall_time - w0) /
 """
 # label: (`benchmarks.neighbour_share.SCENES` name, simulated time timed)
 SCENES = {"martin_moyce_a20": ("martin_moyce_a20", 0.15), "hump": ("hump_dr0.025", 1.5),
-          "column_5k": ("column_5k", 0.3), "column_20k": ("column_20k", 0.3)}
+          "column_5k": ("column_5k", 0.3), "column_20k": ("column_20k", 0.3),
+          "sill": ("case:soares_frazao_2002", 0.3)}
 DEFAULT_SCENES = ("martin_moyce_a20", "hump", "column_5k")
 
 
