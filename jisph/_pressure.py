@@ -102,7 +102,7 @@ class PPESystem:
             out.append((slice(r0, r0 + idx.shape[0]), idx, a))
         return out
 
-    def fold(self):
+    def fold(self, slot_major: Optional[bool] = None):
         """The same operator with the copy map, the surface weights and the exterior term
         folded into per-step weights (decisions.md D13), when the solid rows have tables of
         their own (`SolidPairs`, the fluid rows first). On a fluid row i,
@@ -112,8 +112,8 @@ class PPESystem:
         x[c_rj] with e_r = (Σ_j a_rj + ext_r) s_{m(r)} and v_rj = a_rj s_{c_rj}, then Eᵀ adds
         each dummy's row to its wall particle's (a scatter over the solid rows only). A mat-vec
         is then gathers and sums over weights built once per step, with no copy E of the
-        iterate and no row sums of the weights. From `SLOT_MAJOR_MIN_ROWS` fluid rows the
-        tables are stored [K, rows] (decisions.md D19)."""
+        iterate and no row sums of the weights. The tables are stored [K, rows] if
+        `slot_major`, by default from `SLOT_MAJOR_MIN_ROWS` fluid rows (decisions.md D19)."""
         n, f = self.s.shape[0], self.idx.shape[0]
         starts = tuple(self.solid_start)
         if not self.solid_idx or starts[0] != f or sum(
@@ -134,10 +134,12 @@ class PPESystem:
             ws.append(a * sp[c])
             es.append((jnp.sum(a, axis=1) + ext[rows]) * self.s[self.mirror[rows]])
         cols, ws = (col, *cols), (w, *ws)
-        if f >= SLOT_MAJOR_MIN_ROWS:  # stored [K, rows], summed slot by slot (D19)
+        if slot_major is None:
+            slot_major = f >= SLOT_MAJOR_MIN_ROWS
+        if slot_major:  # stored [K, rows], summed slot by slot (D19)
             cols, ws = tuple(c.T for c in cols), tuple(v.T for v in ws)
         return dataclasses.replace(self, fold_col=cols, fold_w=ws, fold_d=(d, *es),
-                                   slot_major=f >= SLOT_MAJOR_MIN_ROWS)
+                                   slot_major=bool(slot_major))
 
     def matvec(self, x):
         if self.fold_col is not None:
@@ -161,9 +163,8 @@ class PPESystem:
                 acc = acc + w[k] * xp.at[c[k]].get(mode="promise_in_bounds")
             return acc
 
-        rows = 1 if self.slot_major else 0
         top = self.fold_d[0] * x[:f] - off(self.fold_col[0], self.fold_w[0])
-        low = [e * x[self.mirror[r0:r0 + c.shape[rows]]] - off(c, w) for r0, c, w, e in zip(
+        low = [e * x[self.mirror[r0:r0 + e.shape[0]]] - off(c, w) for r0, c, w, e in zip(
             self.solid_start, self.fold_col[1:], self.fold_w[1:], self.fold_d[1:])]
         low = jax.ops.segment_sum(jnp.concatenate(low), self.mirror[f:] - f,
                                   num_segments=x.shape[0] - f)

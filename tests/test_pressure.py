@@ -123,15 +123,15 @@ def test_folded_mat_vec_is_the_same_operator():
     np.testing.assert_allclose(ta, tb, rtol=0, atol=1e-13 * np.abs(tb).max())
 
 
-def test_slot_major_tables_apply_the_same_operator(monkeypatch):
-    """From `SLOT_MAJOR_MIN_ROWS` fluid rows the folded tables are stored [K, rows] and
-    summed slot by slot (decisions.md D19): the same mat-vec and transpose as the row-major
-    fold and as the unfolded tables, to rounding."""
+def test_slot_major_tables_apply_the_same_operator():
+    """From `SLOT_MAJOR_MIN_ROWS` fluid rows (or asked for) the folded tables are stored
+    [K, rows] and summed slot by slot (decisions.md D19): the same mat-vec and transpose as
+    the row-major fold and as the unfolded tables, to rounding."""
     sy = _capture("brookshaw", static_solids=True, preconditioner="two_level")[2]["system"]
     assert not sy.slot_major  # this small tank is below the size
     plain = dataclasses.replace(sy, fold_col=None, fold_w=None, fold_d=None)
-    monkeypatch.setattr(_pressure, "SLOT_MAJOR_MIN_ROWS", 0)
-    slot = plain.fold()
+    assert plain.fold().slot_major == sy.slot_major  # the default: by size
+    slot = plain.fold(slot_major=True)
     assert slot.slot_major
     assert [c.shape for c in slot.fold_col] == [c.shape[::-1] for c in sy.fold_col]
     x = jnp.asarray(np.random.default_rng(1).standard_normal(sy.s.shape[0]))

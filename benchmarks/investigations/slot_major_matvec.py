@@ -4,13 +4,13 @@ before it and against scipy's CSR mat-vec of the same matrix, on one captured sy
     python -m benchmarks.investigations.slot_major_matvec [SIZES ...]   (default 5000 17000 64000)
 
 For a column collapse of about SIZE particles (float64, 0.1 s in), the system that the next
-step solves is captured (`folded_matvec.capture`) and folded both ways (`SLOT_MAJOR_MIN_ROWS`
-set around the fold). Its mat-vec is timed three ways, 50 times inside one compiled loop for
-the two JAX forms (as CG applies them) and 50 scipy calls, alternated over 21 rounds in one
-process: slot-major (the tables stored [K, rows] and summed slot by slot), row-major (the same
-weights stored [rows, K] and summed along each row by one reduction: the form below
-`SLOT_MAJOR_MIN_ROWS`), and CSR. The medians of the per-round ratios are reported. Writes
-benchmarks/results/slot_major_matvec.json.
+step solves is captured (`folded_matvec.capture`) and folded both ways
+(`PPESystem.fold(slot_major=...)`). Its mat-vec is timed three ways, 50 times inside one
+compiled loop for the two JAX forms (as CG applies them) and 50 scipy calls, alternated over
+21 rounds in one process: slot-major (the tables stored [K, rows] and summed slot by slot),
+row-major (the same weights stored [rows, K] and summed along each row by one reduction: the
+form below `SLOT_MAJOR_MIN_ROWS`), and CSR. The medians of the per-round ratios are reported.
+Writes benchmarks/results/slot_major_matvec.json.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ from jax import lax
 
 from benchmarks.investigations.folded_matvec import capture, median
 from benchmarks.step_costs import csr_matrices
-from jisph import _pressure
 
 OUT = pathlib.Path(__file__).resolve().parents[1] / "results" / "slot_major_matvec.json"
 LOOP, ROUNDS = 50, 21
@@ -38,12 +37,7 @@ LOOP, ROUNDS = 50, 21
 def with_layout(system, slot_major: bool):
     """`system`'s fold redone with the tables stored slot-major or row-major."""
     plain = dataclasses.replace(system, fold_col=None, fold_w=None, fold_d=None)
-    saved = _pressure.SLOT_MAJOR_MIN_ROWS
-    _pressure.SLOT_MAJOR_MIN_ROWS = 0 if slot_major else 1 << 62
-    try:
-        return plain.fold()
-    finally:
-        _pressure.SLOT_MAJOR_MIN_ROWS = saved
+    return plain.fold(slot_major=slot_major)
 
 
 def main():

@@ -1,11 +1,11 @@
-"""Wall time per step of three flows, this tree against another, run alternately (D18).
+"""Wall time per step of a few flows, this tree against another, run alternately (D18, D19).
 
 Martin & Moyce (a/dr = 20, to 0.15 s), the hump case at its default dr (to 1.5 s) and the
 4.9k-particle dam break of `step_costs` (to 0.3 s; `--scenes column_20k`: its 17k one; `sill`:
 the sill case at its own dr, to 0.3 s), skin 0.9 dr, float64; each run in its own process
 after a first tenth of its time that compiles, trees taken in turn for `--rounds` rounds, so
-that the machine's drift falls on both alike.
-Also checks that both trees end at the same positions (their sum to the last digit).
+that the machine's drift falls on both alike. Also checks that both trees end at the same
+positions (their sum to the last digit).
 
     git worktree add -f --detach /tmp/old COMMIT
     python -m benchmarks.investigations.step_ab --old /tmp/old [--rounds 2] [--out FILE] \

@@ -30,7 +30,8 @@ OUT = ROOT / "benchmarks" / "results" / "peer_tree_ab.json"
 
 def run(tree: pathlib.Path, dx: float, tf: float, out: pathlib.Path) -> dict:
     script = tree / "benchmarks" / "peer" / "jisph_dam_break.py"
-    code = (f"import runpy; sys.argv = {[str(script), '--dx', repr(dx), '--tf', repr(tf), '--dT', '0.1', '--out', str(out)]!r}\n"  # noqa: E501
+    argv = [str(script), "--dx", repr(dx), "--tf", repr(tf), "--dT", "0.1", "--out", str(out)]
+    code = (f"import runpy; sys.argv = {argv!r}\n"
             f"runpy.run_path({str(script)!r}, run_name='__main__')")
     subprocess.run(tree_code(code), env=tree_env(tree), cwd=tree, check=True,
                    capture_output=True, text=True)
