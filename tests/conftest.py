@@ -10,7 +10,16 @@ import sys
 import numpy as np
 import pytest
 
-import jisph
+# The suite is compile-bound (XLA's CPU compile is 55 % of its worker time, the chunk's compile
+# alone 5.5 s per scene), so it compiles with XLA's older elemental CPU emitters instead of its
+# MLIR fusion emitters: a chunk compiles 41 % faster with the same results (decisions.md D20).
+# Set before jax starts its backend; the CLI and notebook subprocesses inherit it.
+_FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
+if _FAST_COMPILE.split("=")[0] not in os.environ.get("XLA_FLAGS", "") and \
+        not os.environ.get("JISPH_TEST_DEFAULT_EMITTERS"):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+
+import jisph  # noqa: E402
 
 # One XLA compilation cache for the whole test session (and the CLI subprocesses it starts,
 # through the environment): tests that build the same scene compile its step once. The
@@ -54,7 +63,8 @@ def run_on_two_host_devices(code: str, cfg: dict) -> dict:
     """Run `code` in a subprocess with two CPU devices (``XLA_FLAGS=
     --xla_force_host_platform_device_count=2``), passing `cfg` as JSON in argv[1]; returns the
     JSON object of its last stdout line."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
+                                       + " --xla_force_host_platform_device_count=2").strip(),
                JAX_PLATFORMS="cpu")
     root = pathlib.Path(__file__).resolve().parents[1]
     run = subprocess.run([sys.executable, "-c", code, json.dumps(cfg)], env=env, cwd=root,
