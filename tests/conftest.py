@@ -13,11 +13,28 @@ import pytest
 # The suite is compile-bound (XLA's CPU compile is 55 % of its worker time, the chunk's compile
 # alone 5.5 s per scene), so it compiles with XLA's older elemental CPU emitters instead of its
 # MLIR fusion emitters: a chunk compiles 41 % faster with the same results (decisions.md D20).
-# Set before jax starts its backend; the CLI and notebook subprocesses inherit it.
+# Set before jax starts its backend; the xdist workers and the CLI and notebook subprocesses
+# inherit it. XLA aborts on a flag it does not know, so a jaxlib without this one (older or
+# newer than the measured 0.10.2) is probed first, once, in a subprocess, and keeps its defaults.
 _FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
-if _FAST_COMPILE.split("=")[0] not in os.environ.get("XLA_FLAGS", "") and \
-        not os.environ.get("JISPH_TEST_DEFAULT_EMITTERS"):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+
+
+def _xla_knows(flag: str) -> bool:
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(),
+               JAX_PLATFORMS="cpu")
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env,
+                           capture_output=True, timeout=120, check=False)
+    return probe.returncode == 0
+
+
+if not os.environ.get("JISPH_TEST_DEFAULT_EMITTERS") and \
+        _FAST_COMPILE.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+    if _xla_knows(_FAST_COMPILE):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+    else:  # the workers inherit the answer
+        os.environ["JISPH_TEST_DEFAULT_EMITTERS"] = "1"
+        print(f"tests/conftest.py: this XLA does not know {_FAST_COMPILE}; compiling with its "
+              "defaults (slower)", file=sys.stderr)
 
 import jisph  # noqa: E402
 
