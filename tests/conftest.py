@@ -19,9 +19,13 @@ import pytest
 _FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
 
 
+def _xla_flags_with(flag: str) -> str:
+    """This process's XLA_FLAGS with `flag` appended."""
+    return (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
 def _xla_knows(flag: str) -> bool:
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(),
-               JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=_xla_flags_with(flag), JAX_PLATFORMS="cpu")
     probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env,
                            capture_output=True, timeout=120, check=False)
     return probe.returncode == 0
@@ -30,7 +34,7 @@ def _xla_knows(flag: str) -> bool:
 if not os.environ.get("JISPH_TEST_DEFAULT_EMITTERS") and \
         _FAST_COMPILE.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
     if _xla_knows(_FAST_COMPILE):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+        os.environ["XLA_FLAGS"] = _xla_flags_with(_FAST_COMPILE)
     else:  # the workers inherit the answer
         os.environ["JISPH_TEST_DEFAULT_EMITTERS"] = "1"
         print(f"tests/conftest.py: this XLA does not know {_FAST_COMPILE}; compiling with its "
@@ -80,8 +84,7 @@ def run_on_two_host_devices(code: str, cfg: dict) -> dict:
     """Run `code` in a subprocess with two CPU devices (``XLA_FLAGS=
     --xla_force_host_platform_device_count=2``), passing `cfg` as JSON in argv[1]; returns the
     JSON object of its last stdout line."""
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
-                                       + " --xla_force_host_platform_device_count=2").strip(),
+    env = dict(os.environ, XLA_FLAGS=_xla_flags_with("--xla_force_host_platform_device_count=2"),
                JAX_PLATFORMS="cpu")
     root = pathlib.Path(__file__).resolve().parents[1]
     run = subprocess.run([sys.executable, "-c", code, json.dumps(cfg)], env=env, cwd=root,
