@@ -245,17 +245,24 @@ def _calibrate(args):
     summary.update(fit_points=int(np.count_nonzero(~held)), holdout=split,
                    identifiability=ident)
     atomic_write_text(out / "calibration.json", json.dumps(_plain(summary), indent=2))
+    sensors = np.isfinite(data["y"])
+    columns = dict(experiment=experiment, t_s=data["t"], x_m=data["x"])
+    if sensors.any():  # pressure sensors: their height, and levels that are piezometric
+        columns["sensor_y_m"] = data["y"]
     write_csv(out / "calibration.csv",
-              dict(experiment=experiment, t_s=data["t"], x_m=data["x"],
-                   measured_m=data["level"], before_m=res.levels_before,
+              dict(columns, measured_m=data["level"], before_m=res.levels_before,
                    after_m=res.levels_after, holdout=held.astype(int)),
               [f"jisph calibrate {label}: {', '.join(names)} by {args.optimizer}; "
-               f"smooth level (area per length) at the measured points",
+               f"smooth level (area per length) at the measured points"
+               + ("; at a pressure sensor (sensor_y_m given) its piezometric level "
+                  "y + p/(rho0 g), p the kernel mean of the fluid's pressure within 2h"
+                  if sensors.any() else ""),
                "experiment: " + ", ".join(f"{i} = {c.name}" for i, c in enumerate(cases)),
                "holdout: 1 = held out of the fit ("
                + (", ".join(args.holdout) if args.holdout else "no --holdout") + "), 0 = fitted",
                "sources: " + ", ".join(sorted(set(data["source"].tolist())))],
-              {"t_s": "s", "x_m": "m", "measured_m": "m", "before_m": "m", "after_m": "m"})
+              {k: "m" if k != "t_s" else "s" for k in columns if k != "experiment"}
+              | {"measured_m": "m", "before_m": "m", "after_m": "m"})
     vals = ", ".join(f"{k} {start[k]:.6g} -> {v:.6g}" for k, v in res.values.items())
     print(f"{label}: {vals}; RMS misfit {1e3 * res.misfit_before:.2f} -> "
           f"{1e3 * res.misfit_after:.2f} mm over the {np.count_nonzero(~held)} fitted "

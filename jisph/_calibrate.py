@@ -67,7 +67,7 @@ from ._rollout import (CFLWarning, LevelGauge, Rollout, RolloutError, RolloutInf
                        BatchRollout, gauge_for, rollout, schedule, smooth_level)
 from ._scenes import bed_elevation, bed_polyline
 from ._data import read_csv
-from ._validate import data_points, relative_error
+from ._validate import data_points, pressure_points, relative_error
 
 SECANTS = ("forward", "central")  # Gauss-Newton's secant Jacobians (D16)
 DEFAULT_BOUNDS = {"beta": (0.5, 0.99), "mu": (0.0, math.inf), "gate_speed": (0.0, math.inf),
@@ -168,6 +168,16 @@ def as_points(data):
     return t, x, y
 
 
+def sensor_heights(data) -> Optional[np.ndarray]:
+    """The heights ``y[M]`` (m) of a data dict's pressure points (key "y": finite for a
+    pressure sensor at (x, y), whose "level" is its piezometric level y + p/(ρ0 g); NaN for a
+    water level), or None where the data hold levels only."""
+    if not isinstance(data, dict) or "y" not in data:
+        return None
+    y = np.asarray(data["y"], float).ravel()
+    return y if np.isfinite(y).any() else None
+
+
 class Objective:
     """The calibration loss of a scene against measured levels, compiled once.
 
@@ -204,6 +214,11 @@ class Objective:
                                  + (f" of {len(data)}" if isinstance(data, (list, tuple))
                                     else ""))
             points = [as_points(d) for d in data]
+            with_sensors = [i for i, d in enumerate(data) if sensor_heights(d) is not None]
+            if with_sensors:
+                raise ValueError(f"experiment(s) {with_sensors} hold pressure points; a joint "
+                                 "calibration of several experiments reads levels only "
+                                 "(calibrate a pressure series on its own)")
             scene = batch.scenes[0]
         else:
             scene = _resolve(scene_or_case)
@@ -238,7 +253,8 @@ class Objective:
         else:
             self.t, self.x, self.y = as_points(data)
             self.rollout = Rollout(scene, self.t, self.x, checkpoint=checkpoint,
-                                   params=params0, **(rollout_kwargs or {}))
+                                   params=params0, y_obs=sensor_heights(data),
+                                   **(rollout_kwargs or {}))
         if self.weights is not None and self.weights.shape != self.y.shape:
             raise ValueError(f"weights has {self.weights.size} entries for {self.y.size} "
                              "data points")
@@ -563,8 +579,10 @@ def calibrate(scene_or_case, data, params0: Optional[Params] = None,
         run as one vmapped rollout (`_rollout.BatchRollout`; sharded over the local
         devices when there are several). The calibrated parameters are shared; every other
         `Params` field stays each experiment's own. The loss pools all their points.
-      data: measured points ``(t[M] s, x[M] m, level[M] m)`` (see `as_points`); for
-        several experiments a list with one such triple per experiment.
+      data: measured points ``(t[M] s, x[M] m, level[M] m)`` (see `as_points`), or a dict
+        with keys t, x, level and optionally y, the heights of pressure sensors whose "level"
+        is the piezometric level y + p/(ρ0 g) (`sensor_heights`, `case_data_points`); for
+        several experiments a list with one set of levels per experiment.
       params0: start values (default: the scene's params). The scene must use the smooth
         surface rule if "beta" is calibrated: with the hard rule (11) d(loss)/dβ = 0 almost
         everywhere, and this raises ValueError.
@@ -791,24 +809,36 @@ def spheric_test5_data(snapshots=None, drop_overturned=True):
 
 def case_data_points(case, t_end: Optional[float] = None) -> dict:
     """The measured levels a case lists (``[outputs] data`` of kind "level", "depth" and
-    "profiles") as calibration points ``dict(t, x, level, source, bed)`` (s, m, m, file
-    name, m), with the selection of `_validate.compare`: t ≤ t_end (and the entry's t_max),
-    x inside the channel (and ≤ x_max), "level" and "depth" depths > 2 dr (a depth becomes a
-    level: + the bed elevation at x, which ``bed`` holds, 0 for the other kinds, so that
-    eq. (22) divides by the measured quantity, `misfit_summary`); overturned parts of
-    digitised profiles are dropped (the smooth level is a depth). A rollout of the case's
-    scene reads its levels above the same bed (`_rollout.scene_bed`, its gauge's default).
+    "profiles") and its pressure series (kind "pressure") as calibration points ``dict(t, x,
+    level, source, bed, y)`` (s, m, m, file name, m, m), with the selection of
+    `_validate.compare`: t ≤ t_end (and the entry's t_max), x inside the channel (and ≤
+    x_max), "level" and "depth" depths > 2 dr, "pressure" P ≥ its p_min. A depth becomes a
+    level: + the bed elevation at x, which ``bed`` holds, 0 for the other level kinds, so that
+    eq. (22) divides by the measured quantity (`misfit_summary`); overturned parts of
+    digitised profiles are dropped (the smooth level is a depth). A pressure P = p/(ρ0 g H)
+    at the entry's probe (x_p, y_p) becomes the sensor's piezometric level y_p + P·H (m):
+    ``x`` = x_p, ``y`` = ``bed`` = y_p, so that the loss stays in metres and eq. (22) divides
+    by the measured pressure, as the validator does (``y`` is NaN for a level; the rollout
+    reads `_reading.probe_pressure` where it is finite). A rollout of the case's scene reads
+    its levels above the same bed (`_rollout.scene_bed`, its gauge's default).
     Raises ValueError naming the case when nothing is left."""
 
     t_end = case.t_end if t_end is None else float(t_end)
-    ts, xs, ys, src, beds = [], [], [], [], []
+    ts, xs, ys, src, beds, heights = [], [], [], [], [], []
     for entry in case["outputs"]["data"]:
-        if entry["kind"] not in ("level", "depth", "profiles"):
+        if entry["kind"] == "pressure":
+            t, p = pressure_points(case, entry, t_end)
+            x_p, y_p = np.asarray(case["outputs"]["probes"], float).reshape(-1, 2)[entry["probe"]]
+            x, bed, y = np.full_like(t, x_p), np.full_like(t, y_p), y_p + p * entry["H"]
+            heights.append(np.full_like(t, y_p))
+        elif entry["kind"] in ("level", "depth", "profiles"):
+            t, x, y = data_points(case, entry, t_end, drop_overturned=True)
+            bed = (bed_elevation(bed_polyline(case), x) if entry["kind"] == "depth"
+                   else np.zeros_like(x))
+            y = y + bed
+            heights.append(np.full_like(t, np.nan))
+        else:
             continue
-        t, x, y = data_points(case, entry, t_end, drop_overturned=True)
-        bed = (bed_elevation(bed_polyline(case), x) if entry["kind"] == "depth"
-               else np.zeros_like(x))
-        y = y + bed
         beds.append(bed)
         ts.append(t)
         xs.append(x)
@@ -817,11 +847,11 @@ def case_data_points(case, t_end: Optional[float] = None) -> dict:
     n = sum(len(v) for v in ts)
     if n == 0:
         kinds = sorted({e["kind"] for e in case["outputs"]["data"]}) or ["none"]
-        raise ValueError(f"case {case.name!r} has no measured levels to calibrate against up "
-                         f"to t = {t_end:g} s (its data kinds: {', '.join(kinds)}; calibration "
-                         "needs 'level', 'depth' or 'profiles' data)")
+        raise ValueError(f"case {case.name!r} has no measured levels or pressures to calibrate "
+                         f"against up to t = {t_end:g} s (its data kinds: {', '.join(kinds)}; "
+                         "calibration needs 'level', 'depth', 'profiles' or 'pressure' data)")
     return dict(t=np.concatenate(ts), x=np.concatenate(xs), level=np.concatenate(ys),
-                source=np.asarray(src), bed=np.concatenate(beds))
+                source=np.asarray(src), bed=np.concatenate(beds), y=np.concatenate(heights))
 
 
 def _resolve(scene_or_case):

@@ -108,3 +108,24 @@ def front(xy, dr, h):
             return float(xs[k] + dx * (a - FRACTION) / (a - b))
         x_hi = float(xs[-1])
     return math.nan
+
+
+def probe_pressure(position, pressure, fluid, probes, h, xp=np):
+    """Pressure at each point of `probes` (``[P, 2]``, m): the kernel-weighted (Shepard) mean
+    of the pressures of the fluid particles within 2h, as SPH codes read a pressure sensor (on
+    a wall the kernel covers the fluid side only). `fluid` is 1 for an active fluid particle
+    and 0 for any other (``[N]``). Not the wall particles: their Neumann pressures spike at an
+    impact (a prototype of Buchner's tank at dr = H/40, over the 63 points with P >= 0.1: 113 %
+    mean error with them, 55 % without). Where no fluid particle is that near, the sensor is
+    dry and reads the air's gauge pressure, 0.
+
+    The runs read it on the host (``xp=numpy``); a calibration's rollout reads it traced and
+    differentiated (``xp=jax.numpy``, `_rollout.Rollout` with pressure points): one reading."""
+    probes = xp.reshape(xp.asarray(probes, dtype=position.dtype), (-1, 2))
+    d = position[None, :, :] - probes[:, None, :]
+    d2 = xp.sum(d * d, axis=-1)
+    r = xp.sqrt(xp.maximum(d2, 1e-300))  # a finite gradient where a particle sits on the probe
+    reach = K.SUPPORT * h
+    w = xp.where(r < reach, K.w(xp.minimum(r, reach), h, xp=xp), 0.0) * fluid[None, :]
+    total = xp.sum(w, axis=1)
+    return xp.sum(w * pressure[None, :], axis=1) / xp.where(total > 0, total, 1.0)  # dry: 0

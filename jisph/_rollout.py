@@ -76,6 +76,7 @@ from jax import lax
 
 from . import _kernels as K
 from . import _neighbors as nb
+from . import _reading
 from ._driver import MemberAxis, make_chunk, size_tables, stack_lists, tree_take
 from ._layout import SceneBatch, stack_scenes
 from ._pressure import make_cg_solve
@@ -267,12 +268,16 @@ class Rollout:
       level_width, bed, x_range: of the `LevelGauge` (`gauge_for`; by default the scene's own
         bed, so that the levels are above the datum like a case's data).
       cg_rtol: override the scene's CG tolerance (the adjoint solve uses the same).
+      y_obs: ``[M]`` optional heights (m): where finite, the observation is a pressure sensor
+        at (x_obs, y_obs), and `levels` returns its piezometric level y + p/(ρ0 g) (m; the
+        `_reading.probe_pressure` of the runs), so that a pressure series and levels share
+        one loss in metres; NaN (or no `y_obs`) observes the water level at x_obs.
     """
 
     def __init__(self, scene, t_obs, x_obs, checkpoint: str = "none", dt_max=None,
                  capacity_factor: float = 1.5, segment_length: Optional[int] = None,
                  level_width: float = 2.0, bed="scene", x_range=None, cg_rtol=None,
-                 params: Optional[Params] = None, inner_checkpoint: bool = True):
+                 params: Optional[Params] = None, inner_checkpoint: bool = True, y_obs=None):
         self._configure(scene.config, scene.spec, checkpoint, cg_rtol)
         config = self.config
         p = scene.params if params is None else params
@@ -282,6 +287,7 @@ class Rollout:
         if t_obs.shape != x_obs.shape:
             raise ValueError(f"t_obs and x_obs differ in shape: {t_obs.shape} vs {x_obs.shape}")
         self.t_obs, self.x_obs = t_obs, x_obs
+        self._set_probes(y_obs)
         self._set_schedule(float(state.time), dt_max, [p])
         self.gauge = gauge_for(scene, level_width, bed, x_range)
         kind = np.asarray(state.kind)
@@ -305,6 +311,21 @@ class Rollout:
             config = dataclasses.replace(config, cg_rtol=float(cg_rtol))
         self.config, self.spec, self.checkpoint = config, spec, checkpoint
         self.dtype = config.jdtype
+
+    def _set_probes(self, y_obs):
+        """The pressure sensors among the observations: ``probes[Q, 2]`` (the distinct
+        (x, y) of the points with a finite height) and ``probe_of[M]`` (each point's sensor,
+        -1 for a level)."""
+        m = self.t_obs.shape
+        y = np.full(m, np.nan) if y_obs is None else np.asarray(y_obs, float).ravel()
+        if y.shape != m:
+            raise ValueError(f"y_obs has shape {y.shape}; the observations have {m}")
+        sensor = np.isfinite(y)
+        self.probes, which = np.unique(np.stack([self.x_obs[sensor], y[sensor]], axis=1),
+                                       axis=0, return_inverse=True)
+        self.probe_of = np.full(m, -1, np.int32)
+        self.probe_of[sensor] = np.asarray(which).ravel()
+        self.y_obs = y
 
     def _set_schedule(self, t0, dt_max, params_list):
         """The fixed-step schedule from t0 through the unique times of `self.t_obs`: by
@@ -338,15 +359,24 @@ class Rollout:
         """``(levels[M], RolloutInfo)``: pure, jit- and grad-able in `params`."""
         state = self.state if state is None else state
         nbrs = self.nbrs if nbrs is None else nbrs
-        (bx, bw), info = self.trajectory(params, state, nbrs)
+        buf, info = self.trajectory(params, state, nbrs)
+        bx, bw = buf[0], buf[1]
         slot = jnp.asarray(self.slot)
-        xq = jnp.asarray(self.x_obs, state.position.dtype)
-        return self.gauge.level(xq, bx[slot], bw[slot]), info
+        dtype = state.position.dtype
+        xq = jnp.asarray(self.x_obs, dtype)
+        out = self.gauge.level(xq, bx[slot], bw[slot])
+        if len(self.probes):  # pressure sensors: their piezometric level y + p/(ρ0 g)
+            which = np.maximum(self.probe_of, 0)
+            head = (jnp.asarray(np.nan_to_num(self.y_obs), dtype)
+                    + buf[2][slot, which] / (params.rho0 * params.g))
+            out = jnp.where(jnp.asarray(self.probe_of >= 0), head, out)
+        return out, info
 
     def trajectory(self, params: Params, state, nbrs):
         """``((x[S+1, F], w[S+1, F]), RolloutInfo)``: the x of the particles of
         `fluid_index` and their weights (1 active, 0 left) at each of the S observation
-        times (slot S is scratch), for the gauge. Pure, vmap- and grad-able. The steps are
+        times (slot S is scratch), for the gauge; with pressure sensors (`y_obs`) a third
+        buffer ``p[S+1, Q]``, the pressure at each. Pure, vmap- and grad-able. The steps are
         the drivers' one chunk scan (`_driver.make_chunk`) on the fixed schedule."""
         dtype = state.position.dtype
         fidx = jnp.asarray(self.fluid_index)
@@ -357,9 +387,17 @@ class Rollout:
         def weights_of(st):
             return surface_weight(st.density, rho_lat, params, self.config.free_surface)
 
+        probes = jnp.asarray(self.probes, dtype)
+        h = params.h_over_dr * self.config.dr
+
+        def sensors(st):
+            live = (fluid & st.active).astype(dtype)
+            return _reading.probe_pressure(st.position, st.pressure, live, probes, h, xp=jnp)
+
         def observe(extra, st, info, x):
             """The snapshot at the step's observation slot, and the step's diagnostics."""
-            (bx, bw), surf = extra
+            buf, surf = extra
+            bx, bw = buf[0], buf[1]
             s = weights_of(st)
             live = fluid & st.active
             partial = jnp.sum(live & (s > 0) & (s < 1)).astype(jnp.int32)
@@ -368,13 +406,19 @@ class Rollout:
             k = x["obs"]
             bx = lax.dynamic_update_index_in_dim(bx, st.position[fidx, 0], k, 0)
             bw = lax.dynamic_update_index_in_dim(bw, st.active[fidx].astype(dtype), k, 0)
-            return ((bx, bw), now), (st.dt, info.cg_iterations, info.v_max, partial, flipped)
+            buf = (bx, bw)
+            if len(self.probes):
+                buf += (lax.dynamic_update_index_in_dim(extra[0][2], sensors(st), k, 0),)
+            return (buf, now), (st.dt, info.cg_iterations, info.v_max, partial, flipped)
 
         x0 = state.position[fidx, 0]
         w0 = state.active[fidx].astype(dtype)
         # slot n_slots is the scratch slot written by steps that reach no observation time
         buf0 = (jnp.broadcast_to(x0, (n_slots + 1,) + x0.shape),
                 jnp.broadcast_to(w0, (n_slots + 1,) + w0.shape))
+        if len(self.probes):
+            p0 = sensors(state)
+            buf0 += (jnp.broadcast_to(p0, (n_slots + 1,) + p0.shape),)
         extra0 = (buf0, weights_of(state) < 0.5)
         xs = {"dt": jnp.asarray(self.dts, dtype), "obs": jnp.asarray(self.obs, jnp.int32)}
         code0 = jnp.asarray(0, jnp.int32)
@@ -504,6 +548,7 @@ class BatchRollout(Rollout):
         self.t_obs = np.concatenate([t for t, _ in obs])
         self.x_obs = np.concatenate([x for _, x in obs])
         self.member_of = np.concatenate([np.full(len(t), i) for i, (t, _) in enumerate(obs)])
+        self._set_probes(None)  # levels only: a joint fit reads no pressure sensors
         self._set_schedule(float(batch.state.time[0]), dt_max,
                            [sc.params for sc in batch.scenes])
         self.member_slot = [np.searchsorted(self.times, t).astype(np.int32) for t, _ in obs]
@@ -547,7 +592,7 @@ class BatchRollout(Rollout):
         the shared fields of `params` (padding members dropped)."""
         state = self.state if state is None else state
         nbrs = self.nbrs if nbrs is None else nbrs
-        (bx, bw), info = self._batched(self.params_of(params), state, nbrs)
+        (bx, bw), info = self._batched(self.params_of(params), state, nbrs)  # levels only
         out = []
         for i, gauge in enumerate(self.gauges):
             t, x = self.member_obs[i]

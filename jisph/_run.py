@@ -26,7 +26,6 @@ from . import _reading
 from ._scenes import Scene, bed_elevation
 from ._state import Kind
 from ._simulate import Simulation
-from . import _kernels as K
 from ._output import (RunDirectory, atomic_write_text, frame_fields, save_state, state_arrays,
                       state_from_arrays, write_pvd, write_vtu)
 from ._kernels import lattice_density
@@ -41,25 +40,6 @@ def measure_level(position, kind, active, x_stations, dr, bed=None, h=None):
     xs = np.asarray(x_stations, float)
     floor = np.zeros_like(xs) if bed is None else bed_elevation(bed, xs)
     return _reading.level(x[fl], xs, dr, floor, 1.2 * dr if h is None else h)
-
-
-def probe_pressure(position, pressure, kind, active, probes, h):
-    """Pressure at each point of `probes` (``[P, 2]``, m): the kernel-weighted (Shepard) mean
-    of the pressures of the active fluid particles within 2h, as SPH codes read a pressure
-    sensor (on a wall the kernel covers the fluid side only). Not the wall particles: their
-    Neumann pressures spike at an impact (a prototype of Buchner's tank at dr = H/40, over the
-    63 points with P >= 0.1: 113 % mean error with them, 55 % without). Where no fluid
-    particle is that near the sensor is dry and reads the air's gauge pressure, 0 (host)."""
-
-    probes = np.asarray(probes, float).reshape(-1, 2)
-    fl = (np.asarray(kind) == Kind.FLUID) & np.asarray(active)
-    x = np.asarray(position)[fl]
-    p = np.asarray(pressure)[fl]
-    r = np.linalg.norm(x[None, :, :] - probes[:, None, :], axis=-1)
-    w = K.w(np.minimum(r, K.SUPPORT * h), h, xp=np)
-    w = np.where(r < K.SUPPORT * h, w, 0.0)
-    total = w.sum(axis=1)
-    return (w * p).sum(axis=1) / np.where(total > 0, total, 1.0)  # dry: 0
 
 
 @dataclasses.dataclass
@@ -77,7 +57,7 @@ class Result:
       outflow: ``[T]`` volume (m² per unit width) that left through the open end so far.
       lost: ``[T]`` fluid particles removed because they left the box (wall leaks) so far.
       probe_pressures: ``[T, P]`` pressure (Pa) at the case's ``outputs.probes``
-        (`probe_pressure`).
+        (`_reading.probe_pressure`).
       snapshots: ``{t: dict(position, velocity, pressure, kind, active)}`` at the profile times.
       error: the `SimulationError` that stopped the run early, or None.
       wall_time: seconds of wall time of the run (compilation included).
@@ -331,8 +311,8 @@ def simulate(case, t_end: Optional[float] = None, params=None, *, progress: bool
         gone = n_fluid - int(np.sum(act[kind == Kind.FLUID]))
         samples["lost"].append(sim.lost)
         samples["outflow"].append((gone - sim.lost) * dr * dr)
-        samples["probe_pressures"].append(probe_pressure(
-            pos, st.pressure, kind, act, probes, float(sim.params.h_over_dr) * dr))
+        samples["probe_pressures"].append(_reading.probe_pressure(
+            pos[live], np.asarray(st.pressure)[live], np.ones(int(live.sum())), probes, h))
         samples["t"].append(t)
         if round(t, 12) in prof:
             snaps[float(t)] = {k: np.asarray(getattr(st, k)) for k in _SNAP_FIELDS}

@@ -117,6 +117,17 @@ def data_points(case, entry: dict, t_end: float, drop_overturned: bool = False):
     return t[keep], x[keep], y[keep]
 
 
+def pressure_points(case, entry: dict, t_end: float):
+    """``(t, measured P)`` (s, dimensionless P = p / (ρ0 g H)) of a "pressure" data entry of
+    `case` (columns T = t sqrt(g/H), P), selected as every comparison and calibration uses
+    them: t ≤ t_end and P ≥ the entry's p_min (eq. 22 divides by P), in time order."""
+    d = read_csv(entry["file"], required=("T", "P"))
+    t = d["T"] * math.sqrt(entry["H"] / case["physics"]["g"])
+    keep = (t <= t_end + 1e-12) & (d["P"] >= entry["p_min"])
+    o = np.argsort(t[keep], kind="stable")
+    return t[keep][o], d["P"][keep][o]
+
+
 BORE_RISE = 0.5  # a bore front is where the level first exceeds the still level by half of it
 BORE_COLUMNS = ("t", "front_measured", "front_computed", "lead", "n_ahead", "n_behind",
                 "floor_ahead", "error_ahead", "error_behind", "abs_ahead", "floor_abs",
@@ -218,13 +229,9 @@ def compare(result) -> list:
             x = meas * a
             comp = (np.interp(t, result.t, result.front) - x0) / a
         elif kind == "pressure":
-            d = read_csv(name, required=("T", "P"))
             ph = case["physics"]
             big_h, k = entry["H"], entry["probe"]
-            t = d["T"] * math.sqrt(big_h / ph["g"])
-            keep = (t <= t_run + 1e-12) & (d["P"] >= entry["p_min"])
-            o = np.argsort(t[keep], kind="stable")
-            t, meas = t[keep][o], d["P"][keep][o]
+            t, meas = pressure_points(case, entry, t_run)
             x = np.full_like(t, result.probes[k, 0])
             comp = np.interp(t, result.t, result.probe_pressures[:, k]) / (
                 ph["rho0"] * ph["g"] * big_h)

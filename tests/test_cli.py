@@ -287,7 +287,7 @@ def test_calibrate_several_cases_jointly(calibrated, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["martin_moyce_1952"], "has no measured levels to calibrate against"),
+    (["martin_moyce_1952"], "has no measured levels or pressures to calibrate against"),
     (["spheric_test5", "--fit", "beta,nu"], "unknown parameter 'nu'"),
     (["spheric_test5", "--optimizer", "sgd"], "--optimizer 'sgd'; allowed"),
     (["spheric_test5", "--secant-scheme", "central"], "--secant-scheme central needs --secant"),
