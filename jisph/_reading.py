@@ -124,7 +124,8 @@ def probe_pressure(position, pressure, fluid, probes, h, xp=np):
     probes = xp.reshape(xp.asarray(probes, dtype=position.dtype), (-1, 2))
     d = position[None, :, :] - probes[:, None, :]
     d2 = xp.sum(d * d, axis=-1)
-    r = xp.sqrt(xp.maximum(d2, 1e-300))  # a finite gradient where a particle sits on the probe
+    # a finite gradient where a particle sits on the probe (in float32 too)
+    r = xp.sqrt(xp.maximum(d2, np.finfo(position.dtype).tiny))
     reach = K.SUPPORT * h
     w = xp.where(r < reach, K.w(xp.minimum(r, reach), h, xp=xp), 0.0) * fluid[None, :]
     total = xp.sum(w, axis=1)
