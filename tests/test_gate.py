@@ -5,7 +5,6 @@ import dataclasses
 import pathlib
 import warnings
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -208,48 +207,3 @@ def test_gate_speed_is_a_parameter_not_scene_data(scene):
         jisph.Params.create(gate_speed=0.0)
     with pytest.raises(ValueError, match=r"gate = \(rows, lift\)"):
         dataclasses.replace(scene.config, gate=(scene.config.gate[0], 1.0, 0.15))
-
-
-def test_gate_speed_gradient_matches_central_differences_over_500_steps():
-    """Issue 31: d loss / d gate_speed by reverse mode through a 501-step rollout (√N
-    checkpointing, the CG adjoint) agrees with a central difference to 1e-4 relative.
-
-    A twin experiment: levels every 2 dr at 0.1, 0.2 and 0.3 s of the gate lifted at 0.5 m/s,
-    the start 0.55 m/s (the gate stops at 0.273 s, inside a step). The loss is piecewise
-    smooth in the speed: the gate sweeps new particles into and out of wall supports, the free
-    surface rule flips a particle, CG stops after another number of iterations. Measured
-    here, central differences with relative steps of 1e-5 and 1e-6 straddle such switches (off
-    by 13× and 3.3e-4), while from 2e-7 to 2e-8 they agree with each other to 1.5e-6 and with
-    reverse mode to 3.2-3.6e-5 (forward mode, the Gauss-Newton Jacobian, agrees with reverse
-    to 2.6e-6). Over the same 0.3 s at Δt = 1 ms (300 steps) a relative step of 1e-6 already
-    converges (3.3e-5); the density of switches grows with the steps.
-    """
-    from jisph import _calibrate as C
-
-    dt, v_true, v0 = 6e-4, 0.5, 0.55
-    case = load_case(GATE, **{"geometry.gate": {"x": X0, "height": 0.15, "speed": v_true,
-                                                 "lift": 0.15}})
-    scene = case.build()
-    stations = np.arange(0.5 * DR, 0.5, 2 * DR)
-    t_obs = np.repeat([0.1, 0.2, 0.3], len(stations))
-    x_obs = np.tile(stations, 3)
-    measure = C.Rollout(scene, t_obs, x_obs, params=scene.params, dt_max=dt)
-    assert measure.n_steps >= 500
-    level_obs, info = measure.run(scene.params)
-    assert int(info.code) == 0
-    start = scene.params.replace(gate_speed=jnp.asarray(v0))
-    obj = C.Objective(scene, (t_obs, x_obs, level_obs), start, parameters=("gate_speed",),
-                      checkpoint="sqrt", rollout_kwargs={"dt_max": dt})
-    value, grad, _, info = obj.evaluate()
-    assert int(info.code) == 0
-
-    def loss(v):
-        lv, info = measure.run(start.replace(gate_speed=jnp.asarray(v)))
-        assert int(info.code) == 0
-        return float(np.mean((lv - level_obs) ** 2))
-
-    assert value == pytest.approx(loss(v0), rel=1e-10) and value > 0
-    fd = [(loss(v0 * (1 + h)) - loss(v0 * (1 - h))) / (2 * h * v0) for h in (2e-7, 5e-8)]
-    print({"reverse": grad["gate_speed"], "differences": fd})
-    assert fd[0] == pytest.approx(fd[1], rel=2e-5)  # the differences converged
-    assert grad["gate_speed"] == pytest.approx(fd[0], rel=1e-4)

@@ -38,8 +38,13 @@ def rollout():
 
 def test_gradients_match_central_differences(rollout):
     loss, p0 = rollout
-    value = jax.jit(lambda b, m: loss(b, m)[0])
-    assert int(jax.jit(lambda b, m: loss(b, m)[1])(p0.beta, p0.mu)) == 0  # a clean rollout
+    both = jax.jit(loss)  # one compiled forward run for the value and the result code
+
+    def value(b, m):
+        v, code = both(b, m)
+        assert int(code) == 0  # a clean rollout
+        return v
+
     g_beta, g_mu = jax.jit(jax.grad(lambda b, m: loss(b, m)[0], argnums=(0, 1)))(p0.beta, p0.mu)
     fd_beta = (value(p0.beta + 1e-5, p0.mu) - value(p0.beta - 1e-5, p0.mu)) / 2e-5
     fd_mu = (value(p0.beta, p0.mu + 1e-6) - value(p0.beta, p0.mu - 1e-6)) / 2e-6

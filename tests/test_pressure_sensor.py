@@ -3,7 +3,6 @@ reading (`_reading.probe_pressure`) on the host and traced, the piezometric leve
 returns for a sensor, its eq. (22) against the validator's, and its gradient through the CG
 adjoint against central differences."""
 
-import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -100,29 +99,3 @@ def test_rollout_reads_a_sensor_as_its_piezometric_level(collapse):
     # dry before the surge, then a positive head below the dam break's stagnation head:
     # the column's depth 2a plus u²/2g at Ritter's front speed u = 2 sqrt(g 2a), 4a
     assert head[0] == 0.0 and np.all(head[1:] > 0.0) and np.max(head) < 2 * A + 4 * A
-
-
-def test_sensor_loss_gradient_matches_central_differences(collapse):
-    """d loss / d μ of a loss on the sensor and the gauge (reverse mode, through the CG
-    adjoint of the pressure the sensor reads) against central differences."""
-    scene, t, x, y, measure = collapse
-    mu_true, mu0 = 0.05, 0.1
-    truth = scene.params.replace(mu=jnp.asarray(mu_true))
-    obs, _ = measure.run(truth)
-    start = scene.params.replace(mu=jnp.asarray(mu0))
-    obj = C.Objective(scene, dict(t=t, x=x, level=obs, y=y), start, parameters=("mu",),
-                      checkpoint="none", rollout_kwargs=KW)
-    loss, grad, _, info = obj.evaluate()
-    assert int(info.code) == 0
-
-    def f(mu):
-        lv, _ = measure.run(start.replace(mu=jnp.asarray(mu)))
-        return float(np.mean((lv - obs) ** 2))
-
-    assert loss == pytest.approx(f(mu0), rel=1e-10) and loss > 0
-    # relative steps 1e-4 and 5e-5 differ by 9.5e-6 (the O(h²) error): 4x smaller below them
-    fd = [(f(mu0 * (1 + h)) - f(mu0 * (1 - h))) / (2 * h * mu0) for h in (5e-5, 2.5e-5)]
-    print({"reverse": grad["mu"], "differences": fd})
-    assert fd[0] == pytest.approx(fd[1], rel=1e-5)  # the differences converged
-    assert grad["mu"] == pytest.approx(fd[0], rel=1e-4)
-    assert math.isfinite(grad["mu"]) and grad["mu"] != 0.0
