@@ -78,6 +78,8 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--scheme", choices=("flood", "farmani2019"), default="flood")
     ap.add_argument("--table", type=pathlib.Path)
+    ap.add_argument("--out", type=pathlib.Path, default=OUT,
+                    help=f"the JSON lines file to append to (default {OUT.relative_to(ROOT)})")
     args = ap.parse_args(argv)
     if args.table:
         print(table(args.table.read_text().splitlines()))
@@ -89,8 +91,8 @@ def main(argv=None):
     if args.scheme == "farmani2019":
         over.update(PAPER)
     row = run(args.case, over)
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    with open(OUT, "a") as fh:
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with open(args.out, "a") as fh:
         fh.write(json.dumps(row) + "\n")
     print(json.dumps(row))
 

@@ -149,6 +149,15 @@ def _scheme_key_default(key):
     return None
 
 
+def _coerce_stage(value, default, where: str):
+    """A ``[scheme]`` value: typed as the default scheme's, except that a stage typed by a
+    switch or a name takes either (``clamp_negative_pressure`` is false, true or
+    "surface_band"); `Scheme` then checks it and names what is allowed."""
+    if isinstance(default, (bool, str)) and isinstance(value, (bool, str)):
+        return value
+    return _coerce(value, default, where)
+
+
 def _merge(defaults: dict, case: dict, path) -> dict:
     out = copy.deepcopy(defaults)
     for section, table in case.items():
@@ -163,7 +172,7 @@ def _merge(defaults: dict, case: dict, path) -> dict:
                 if default is None:
                     raise CaseError(f"{path}: unknown key scheme.{key}; allowed in [scheme]: "
                                     f"name, {', '.join(stage_names())}")
-                out[section][key] = _coerce(value, default, f"{path}: scheme.{key}")
+                out[section][key] = _coerce_stage(value, default, f"{path}: scheme.{key}")
                 continue
             if key not in defaults[section]:
                 raise CaseError(f"{path}: unknown key {section}.{key}; allowed in [{section}]: "
@@ -180,8 +189,8 @@ def _override(settings: dict, key: str, value, path) -> None:
             if _scheme_key_default(name) is None:
                 raise CaseError(f"override {key!r}: no such key (case {path}); allowed in "
                                 f"[scheme]: name, {', '.join(stage_names())}")
-            settings[section][name] = _coerce(value, _scheme_key_default(name),
-                                              f"override {key}")
+            settings[section][name] = _coerce_stage(value, _scheme_key_default(name),
+                                                    f"override {key}")
             return
         if section not in settings or name not in settings[section]:
             raise CaseError(f"override {key!r}: no such key (case {path})")

@@ -71,7 +71,9 @@ class Scheme:
       dummy_pressure: "copy" (the paper: P_d = P_w) or "hydrostatic" (Adami et al. 2012:
         P_d = P_w + ρ0 (g − a_w)·(x_d − x_w), solved inside the symmetric PPE).
       shifting: Fickian particle shifting after the correction (`_stages.shift`).
-      clamp_negative_pressure: P < 0 set to 0 after the solve.
+      clamp_negative_pressure: P < 0 set to 0 after the solve: false, true (everywhere) or
+        "surface_band" (only within 2h of a cut support, weighted by the band: a free surface
+        holds no tension, so spray and thin sheets are not pulled together; decisions.md D22).
       wall_guard: fluid nearer than dr/2 to the wall loses its velocity into it.
       bed_guard: fluid below the bed polyline (where the scene has one) is put back on it.
       time_step: "paper" (eq. 10: Δt = 0.1 dr / v_max, the factor as printed) or "adaptive"
@@ -89,7 +91,7 @@ class Scheme:
     wall_source: str = "full"
     dummy_pressure: str = "copy"
     shifting: bool = False
-    clamp_negative_pressure: bool = False
+    clamp_negative_pressure: object = False  # False, True or "surface_band"
     wall_guard: bool = False
     bed_guard: bool = False
     time_step: str = "paper"
@@ -109,7 +111,13 @@ class Scheme:
         need("wall_source", WALL_SOURCES)
         need("dummy_pressure", DUMMY_PRESSURES)
         need("time_step", TIME_STEPS)
-        for name in ("shifting", "clamp_negative_pressure", "wall_guard", "bed_guard"):
+        if self.clamp_negative_pressure not in (False, True, "surface_band") or \
+                isinstance(self.clamp_negative_pressure, (int, float)) and \
+                not isinstance(self.clamp_negative_pressure, bool):
+            raise ValueError(f"scheme {self.name!r}: clamp_negative_pressure = "
+                             f"{self.clamp_negative_pressure!r}; allowed: true, false, "
+                             "'surface_band'")
+        for name in ("shifting", "wall_guard", "bed_guard"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"scheme {self.name!r}: {name} = {getattr(self, name)!r}; "
                                  "allowed: true, false")

@@ -358,7 +358,8 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             s = jnp.where(solid, wet if config.wall_unknowns == "wetted" else wet * s, s)
             s = jnp.where(unknown, s, 0.0)  # (11)
             band = None
-            if config.source == "relaxed" or config.shifting:
+            if (config.source == "relaxed" or config.shifting
+                    or config.clamp_negative_pressure == "surface_band"):
                 # where the support is cut: 1 − s, and with the cut-support rules (which do
                 # not detect a surface row) the ∇·r test too
                 surf = 1.0 - s
@@ -379,7 +380,9 @@ def make_step(config: SceneConfig, spec: nb.NeighborSpec, pair_capacity: int, so
             pressure = system.expand(s * q) * scale  # dummies copy their wall particle
             if offset is not None:
                 pressure = pressure + offset  # ... plus the hydrostatic offset
-            if config.clamp_negative_pressure:
+            if config.clamp_negative_pressure == "surface_band":  # decisions.md D22
+                pressure = pressure + band * jnp.maximum(-pressure, 0.0)
+            elif config.clamp_negative_pressure:
                 pressure = jnp.maximum(pressure, 0.0)
             code = code | jnp.where(info.converged, 0, int(Code.CG_NOT_CONVERGED))
 

@@ -417,3 +417,16 @@ def test_a_friction_coefficient_turns_its_stage_on_in_the_settings():
     assert on["solver"]["wall_friction"] is True
     assert on.build().config.wall_friction
     assert load_case("cadam_bump")["solver"]["wall_friction"] is False
+
+
+def test_the_tension_release_is_a_switch_or_a_name():
+    """`scheme.clamp_negative_pressure` takes false, true or "surface_band" (decisions.md D22)
+    from a case or an override; anything else is refused with what is allowed."""
+    for value in (False, True, "surface_band"):
+        case = jisph.load_case("buchner_2002", **{"scheme.clamp_negative_pressure": value})
+        assert case["scheme"]["clamp_negative_pressure"] == value
+    assert jisph.get_scheme("flood").clamp_negative_pressure is False  # not the default (D22)
+    assert jisph.get_scheme("farmani2019").clamp_negative_pressure is False
+    with pytest.raises(jisph.CaseError, match="clamp_negative_pressure = 'band'; allowed: "
+                                              "true, false, 'surface_band'"):
+        jisph.load_case("buchner_2002", **{"scheme.clamp_negative_pressure": "band"})

@@ -4,6 +4,7 @@ carry ∂P/∂y = −ρg through the wall layers, the exterior term vanishes in 
 tangential at a flat surface and carries the velocity with it, the time-step rule takes the
 smallest bound, the wall friction is its law per length of wetted wall (D11)."""
 
+import dataclasses
 import math
 
 import jax.numpy as jnp
@@ -233,3 +234,42 @@ def test_wall_shear_acts_on_the_velocity_relative_to_the_wall_along_it():
             assert np.allclose(a, a0, rtol=1e-12, atol=0)
         else:  # a wall faster than the fluid drags it along
             assert np.all(a[:, 0] >= 0) and a[:, 0].max() > 0
+
+
+def test_surface_band_holds_no_tension_and_leaves_the_bulk_alone():
+    """`clamp_negative_pressure = "surface_band"` (decisions.md D22): water expanding
+    everywhere (u = k (x − x_c)), with a 4 × 3 droplet lifted out of its surface, is pulled
+    into tension by the projection. With the release the droplet (all of it in the band) keeps
+    P ≥ 0, the flat surface row (band 0.94 there: the smooth ∇·r ramp) keeps at most a tenth
+    of its tension, and the bulk more than 2h below the surface has the very pressures of the
+    scheme without it (the same solve)."""
+    dr, depth = 0.02, 0.2
+    out = {}
+    for clamp in (False, "surface_band"):
+        scene = jisph.still_tank(length=0.4, depth=depth, dr=dr, wall_height=0.4,
+                                 clamp_negative_pressure=clamp)
+        st = scene.state
+        fl = np.asarray(st.kind) == int(Kind.FLUID)
+        x = np.asarray(st.position).copy()
+        drop = fl & (np.abs(x[:, 0] - 0.2) < 1.6 * dr) & (x[:, 1] > depth - 3 * dr)
+        x[drop, 1] += 4 * dr  # 1 dr of air under it: out of the surface's support
+        u = np.where(fl[:, None], 2.0 * (x - np.array([0.2, 0.5 * depth])), 0.0)
+        scene = dataclasses.replace(scene, state=st.replace(position=jnp.asarray(x),
+                                                            velocity=jnp.asarray(u)))
+        sim = Simulation.from_scene(scene, chunk_steps=1)
+        sim.advance(1e-4)
+        assert sim.steps >= 1
+        out[clamp] = np.asarray(sim.state.pressure)
+    y = x[:, 1]
+    assert drop.sum() == 12
+    top = fl & ~drop & (y > depth - 1.5 * dr) & (y < depth) & (np.abs(x[:, 0] - 0.2) > 4 * dr)
+    # 2h below the notch the droplet left (its floor at 0.13 m) and the surface row
+    bulk = fl & (y < depth - 6 * dr) & (y > dr) & (np.abs(x[:, 0] - 0.2) < 0.14)
+    plain, band = out[False], out["surface_band"]
+    print({"plain: droplet P min": plain[drop].min(), "top row": plain[top].min(),
+           "released: top row": band[top].min(), "bulk P": (plain[bulk].min(), plain[bulk].max())})
+    assert plain[drop].min() < -1.0 and plain[top].min() < -1.0  # tension without the release
+    assert band[drop].min() >= 0.0
+    assert band[top].min() >= 0.1 * plain[top].min()
+    assert bulk.sum() > 20 and plain[bulk].min() < -1.0  # the bulk is in tension too, and keeps it
+    np.testing.assert_array_equal(band[bulk], plain[bulk])
