@@ -91,7 +91,7 @@ class Scheme:
     wall_source: str = "full"
     dummy_pressure: str = "copy"
     shifting: bool = False
-    clamp_negative_pressure: object = False  # False, True or "surface_band"
+    clamp_negative_pressure: bool | str = False  # False, True or "surface_band"
     wall_guard: bool = False
     bed_guard: bool = False
     time_step: str = "paper"
@@ -111,11 +111,10 @@ class Scheme:
         need("wall_source", WALL_SOURCES)
         need("dummy_pressure", DUMMY_PRESSURES)
         need("time_step", TIME_STEPS)
-        if self.clamp_negative_pressure not in (False, True, "surface_band") or \
-                isinstance(self.clamp_negative_pressure, (int, float)) and \
-                not isinstance(self.clamp_negative_pressure, bool):
+        clamp = self.clamp_negative_pressure
+        if not (isinstance(clamp, bool) or clamp == "surface_band"):
             raise ValueError(f"scheme {self.name!r}: clamp_negative_pressure = "
-                             f"{self.clamp_negative_pressure!r}; allowed: true, false, "
+                             f"{clamp!r}; allowed: true, false, "
                              "'surface_band'")
         for name in ("shifting", "wall_guard", "bed_guard"):
             if not isinstance(getattr(self, name), bool):
